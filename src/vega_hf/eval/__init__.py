@@ -1,0 +1,1 @@
+"""Evaluation: PDM score (PDMS / EPDMS), instruction-following and open-loop metrics."""

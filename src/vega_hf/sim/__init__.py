@@ -1,0 +1,1 @@
+"""InstructScene-Sim: a procedural driving world with instruction-conditioned expert futures."""
