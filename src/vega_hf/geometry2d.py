@@ -121,3 +121,181 @@ def project_to_polyline(points, polyline):
     cross = seg_i[..., 0] * rel_i[..., 1] - seg_i[..., 1] * rel_i[..., 0]
     d = np.sign(cross) * np.sqrt(take(dist2))
     return s, d, np.arctan2(seg_i[..., 1], seg_i[..., 0])
+
+
+# --- Added for the PDM scorer (eval helper): bounding-box prefiltered tests over many points / boxes. ---
+
+
+def polygon_bounds(polygon):
+    """(K, 2) polygon -> (4,) axis-aligned bounds (xmin, ymin, xmax, ymax)."""
+    poly = np.asarray(polygon, dtype=np.float64)
+    return np.concatenate([poly.min(0), poly.max(0)])
+
+
+def points_in_polygons(points, polygons):
+    """Even-odd membership of many points in several polygons, testing only points inside each bounding box.
+
+    Same answers as :func:`points_in_any_polygon`, much faster when polygons are small against the spread of
+    the points (map polygons against every ego corner of every plan).
+
+    Args:
+        points: (..., 2).
+        polygons: list of L (K_l, 2) vertex arrays.
+    Returns:
+        (..., L) bool.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    flat = points.reshape(-1, 2)
+    out = np.zeros((flat.shape[0], len(polygons)), dtype=bool)
+    for j, poly in enumerate(polygons):
+        b = polygon_bounds(poly)
+        cand = np.flatnonzero((flat[:, 0] >= b[0]) & (flat[:, 0] <= b[2]) & (flat[:, 1] >= b[1]) & (flat[:, 1] <= b[3]))
+        if cand.size:
+            out[cand, j] = points_in_polygon(flat[cand], poly)
+    return out.reshape(points.shape[:-1] + (len(polygons),))
+
+
+def segments_intersect(a0, a1, b0, b1):
+    """Whether segments a0-a1 and b0-b1 intersect (touching and collinear overlap count). All (..., 2)."""
+    a0, a1, b0, b1 = (np.asarray(v, dtype=np.float64) for v in (a0, a1, b0, b1))
+
+    def orient(p, q, r):
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+
+    def on_segment(p, q, r):  # r collinear with p-q: inside its bounding box?
+        return ((np.minimum(p[..., 0], q[..., 0]) <= r[..., 0]) & (r[..., 0] <= np.maximum(p[..., 0], q[..., 0]))
+                & (np.minimum(p[..., 1], q[..., 1]) <= r[..., 1]) & (r[..., 1] <= np.maximum(p[..., 1], q[..., 1])))
+
+    d1, d2 = orient(b0, b1, a0), orient(b0, b1, a1)
+    d3, d4 = orient(a0, a1, b0), orient(a0, a1, b1)
+    proper = (((d1 > 0) & (d2 < 0)) | ((d1 < 0) & (d2 > 0))) & (((d3 > 0) & (d4 < 0)) | ((d3 < 0) & (d4 > 0)))
+    touch = ((d1 == 0) & on_segment(b0, b1, a0)) | ((d2 == 0) & on_segment(b0, b1, a1)) \
+        | ((d3 == 0) & on_segment(a0, a1, b0)) | ((d4 == 0) & on_segment(a0, a1, b1))
+    return proper | touch
+
+
+def convex_polygons_intersect_polygon(convex, polygon):
+    """Whether convex polygons (e.g. oriented boxes) intersect one simple, possibly non-convex polygon.
+
+    True when a vertex of one lies inside the other or two edges cross (shapely's ``intersects``, up to
+    exact-boundary ties). Only convex polygons whose bounding box meets the polygon's are tested.
+
+    Args:
+        convex: (..., K, 2) vertices in order.
+        polygon: (M, 2) vertices.
+    Returns:
+        (...,) bool.
+    """
+    convex = np.asarray(convex, dtype=np.float64)
+    poly = np.asarray(polygon, dtype=np.float64)
+    lead = convex.shape[:-2]
+    flat = convex.reshape((-1,) + convex.shape[-2:])
+    out = np.zeros(flat.shape[0], dtype=bool)
+    b = polygon_bounds(poly)
+    lo, hi = flat.min(1), flat.max(1)
+    cand = np.flatnonzero((lo[:, 0] <= b[2]) & (hi[:, 0] >= b[0]) & (lo[:, 1] <= b[3]) & (hi[:, 1] >= b[1]))
+    if cand.size == 0:
+        return out.reshape(lead)
+    c = flat[cand]  # (N, K, 2)
+    hit = points_in_polygon(c, poly).any(-1)
+    # Polygon vertices inside a convex polygon: on the left of (or on) every counter-clockwise edge.
+    edges = np.roll(c, -1, axis=1) - c  # (N, K, 2)
+    rel = poly[None, None, :, :] - c[:, :, None, :]  # (N, K, M, 2)
+    cross = edges[:, :, None, 0] * rel[..., 1] - edges[:, :, None, 1] * rel[..., 0]
+    hit |= ((cross >= 0).all(1) | (cross <= 0).all(1)).any(-1)
+    # Edge crossings.
+    a0, a1 = c[:, :, None, :], np.roll(c, -1, axis=1)[:, :, None, :]
+    p0, p1 = poly[None, None, :, :], np.roll(poly, -1, axis=0)[None, None, :, :]
+    hit |= segments_intersect(a0, a1, p0, p1).any((-1, -2))
+    out[cand] = hit
+    return out.reshape(lead)
+
+
+def _rectangle_frame(rect):
+    """(..., 4, 2) rectangle (FL, RL, RR, FR order or any order with 0-1 and 0-3 edges) -> centre, axes, halves."""
+    center = rect.mean(-2)
+    u = rect[..., 0, :] - rect[..., 1, :]  # along the length
+    v = rect[..., 0, :] - rect[..., 3, :]  # along the width
+    lu = np.linalg.norm(u, axis=-1)
+    lv = np.linalg.norm(v, axis=-1)
+    return center, u / np.maximum(lu, 1e-12)[..., None], v / np.maximum(lv, 1e-12)[..., None], lu / 2, lv / 2
+
+
+def rectangles_overlap(a, b):
+    """Separating-axis test specialised to rectangles (oriented boxes), touching counts as overlap.
+
+    Same answers as :func:`convex_polygons_overlap` on rectangles with 4 axes instead of 8 and no
+    vertex projections. Vertices in order (e.g. :func:`oriented_box_corners`).
+
+    Args:
+        a: (..., 4, 2), b: (..., 4, 2), broadcastable.
+    Returns:
+        (...,) bool.
+    """
+    ca, ua, va, hua, hva = _rectangle_frame(np.asarray(a, dtype=np.float64))
+    cb, ub, vb, hub, hvb = _rectangle_frame(np.asarray(b, dtype=np.float64))
+    d = cb - ca
+    dot = lambda x, y: (x * y).sum(-1)  # noqa: E731
+    separated = np.zeros(np.broadcast_shapes(d.shape[:-1], ub.shape[:-1]), dtype=bool)
+    for axis in (ua, va, ub, vb):
+        ra = hua * np.abs(dot(ua, axis)) + hva * np.abs(dot(va, axis))
+        rb = hub * np.abs(dot(ub, axis)) + hvb * np.abs(dot(vb, axis))
+        separated |= np.abs(dot(d, axis)) > ra + rb + 1e-9
+    return ~separated
+
+
+def segment_rectangle_overlap(p0, p1, rect):
+    """Whether segments p0-p1 (..., 2) touch rectangles (..., 4, 2) (separating axes: the rectangle's two and
+    the segment's normal)."""
+    p0, p1 = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    c, u, v, hu, hv = _rectangle_frame(np.asarray(rect, dtype=np.float64))
+    mid, half = (p0 + p1) / 2, (p1 - p0) / 2
+    d = mid - c
+    dot = lambda x, y: (x * y).sum(-1)  # noqa: E731
+    separated = np.abs(dot(d, u)) > hu + np.abs(dot(half, u)) + 1e-9
+    separated |= np.abs(dot(d, v)) > hv + np.abs(dot(half, v)) + 1e-9
+    normal = np.stack([-half[..., 1], half[..., 0]], -1)
+    normal = normal / np.maximum(np.linalg.norm(normal, axis=-1), 1e-12)[..., None]
+    separated |= np.abs(dot(d, normal)) > hu * np.abs(dot(u, normal)) + hv * np.abs(dot(v, normal)) + 1e-9
+    return ~separated
+
+
+def points_in_polygons_banded(points, polygons):
+    """Same answers as :func:`points_in_polygons`, testing each polygon edge only against the points whose
+    y lies in the edge's y-range (the only ones its horizontal ray can cross).
+
+    The points are sorted by y once; every (edge, point-in-band) pair of every polygon is evaluated in one
+    vectorised pass and the crossings are counted per (point, polygon). The cost follows the number of such
+    pairs instead of points x vertices, which matters for long, finely sampled lane and road polygons.
+
+    Args:
+        points: (..., 2).
+        polygons: list of L (K_l, 2) vertex arrays.
+    Returns:
+        (..., L) bool.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    pts = points.reshape(-1, 2)
+    n, n_poly = len(pts), len(polygons)
+    if n == 0 or n_poly == 0:
+        return np.zeros(points.shape[:-1] + (n_poly,), dtype=bool)
+    polys = [np.asarray(p, dtype=np.float64) for p in polygons]
+    x0 = np.concatenate([p[:, 0] for p in polys])
+    y0 = np.concatenate([p[:, 1] for p in polys])
+    x1 = np.concatenate([np.roll(p[:, 0], -1) for p in polys])
+    y1 = np.concatenate([np.roll(p[:, 1], -1) for p in polys])
+    poly_of = np.repeat(np.arange(n_poly), [len(p) for p in polys])
+    order = np.argsort(pts[:, 1], kind="stable")
+    ys = pts[order, 1]
+    # (y0 > py) != (y1 > py)  <=>  min(y0, y1) <= py < max(y0, y1)
+    lo = np.searchsorted(ys, np.minimum(y0, y1), side="left")
+    hi = np.searchsorted(ys, np.maximum(y0, y1), side="left")
+    cnt = hi - lo
+    edge = np.repeat(np.arange(len(x0)), cnt)
+    offset = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    pidx = order[lo[edge] + offset]
+    px, py = pts[pidx, 0], pts[pidx, 1]
+    x_at = x0[edge] + (py - y0[edge]) * (x1[edge] - x0[edge]) / (y1[edge] - y0[edge])
+    cross = px < x_at
+    counts = np.bincount(pidx[cross] * n_poly + poly_of[edge[cross]], minlength=n * n_poly)
+    return (counts.reshape(n, n_poly) % 2 == 1).reshape(points.shape[:-1] + (n_poly,))

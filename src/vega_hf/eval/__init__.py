@@ -1,1 +1,23 @@
-"""Evaluation: PDM score (PDMS / EPDMS), instruction-following and open-loop metrics."""
+"""Evaluation: PDM score (PDMS / EPDMS), instruction-following and open-loop metrics, the evaluate runner.
+
+Public API:
+
+- :func:`score_plans` ``(plans (P, 8, 3), geometry, intent="default", config=PDMConfig(), previous_states=None,
+  human_plan=None) -> PDMResult`` — every NAVSIM v1 / v2 sub-metric and the totals per plan;
+  :func:`best_of_n`; :func:`prepare_scene` to reuse one scene for many calls.
+- :mod:`~vega_hf.eval.tracking`: ``interpolate_plan``, ``simulate_plans`` (LQR + kinematic bicycle).
+- :mod:`~vega_hf.eval.instruction`: ``plan_labels``, ``instruction_accuracy``, ``open_loop_errors``,
+  ``plan_diversity``, ``scene_diversity``.
+- :mod:`~vega_hf.eval.runner`: ``evaluate(examples, methods, EvalConfig) -> EvalResult``; planners in
+  :mod:`~vega_hf.eval.baselines`; tables in :mod:`~vega_hf.eval.tables`; ``vega-hf evaluate`` in
+  :mod:`~vega_hf.eval.cli`.
+"""
+
+from .pdm import METRIC_COLUMNS, PDMConfig, PDMResult, best_of_n, score_plans
+from .scene import ScenePrimitives, prepare_scene
+from .tracking import interpolate_plan, simulate_plans
+
+__all__ = [
+    "METRIC_COLUMNS", "PDMConfig", "PDMResult", "ScenePrimitives", "best_of_n", "interpolate_plan",
+    "prepare_scene", "score_plans", "simulate_plans",
+]

@@ -1,0 +1,86 @@
+"""Planners the evaluation runner compares: the expert, constant velocity, and a ``VegaPipeline`` adapter.
+
+Every planner is a callable ``plan_fn(examples, instructions, num_trajectories) -> np.ndarray``
+(B, N, 8, 3) of poses at t = 0.5 ... 4.0 s in the ego frame, where ``examples`` are rows of the example
+schema (:mod:`vega_hf.data.schema`) and ``instructions`` the texts to follow (the runner passes the
+default instruction for the "default instruction" baseline). A planner may instead return a
+``(plans, selected_index (B,))`` pair when it picks one of its N plans itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..data.schema import PLAN_SLICE
+
+PLAN_TIMES = np.arange(1, 9) * 0.5  # s
+
+
+def example_poses(example) -> np.ndarray:
+    """(14, 3) float64 poses of an example (t = -1.5 ... +5.0 s, ego frame)."""
+    poses = np.asarray(example["poses"], dtype=np.float64)
+    if poses.shape != (14, 3):
+        raise ValueError(f"example['poses']: expected (14, 3), got {poses.shape}")
+    return poses
+
+
+def example_velocity(example) -> np.ndarray:
+    """(2,) ego velocity at t0 (m/s, ego frame) from ``ego_status``."""
+    return np.asarray(example["ego_status"]["velocity"], dtype=np.float64)[:2]
+
+
+def expert_planner(examples, instructions, num_trajectories: int = 1) -> np.ndarray:
+    """The logged / expert future (poses 4..11): the upper bound of every table. N is always 1."""
+    return np.stack([example_poses(ex)[PLAN_SLICE] for ex in examples])[:, None]
+
+
+def constant_velocity_plan(speed: float) -> np.ndarray:
+    """(8, 3) straight plan at ``speed`` m/s along the current heading (NAVSIM's ConstantVelocityAgent)."""
+    return np.stack([speed * PLAN_TIMES, np.zeros(8), np.zeros(8)], -1)
+
+
+def constant_velocity_planner(examples, instructions, num_trajectories: int = 1) -> np.ndarray:
+    """Constant speed |v0| straight ahead, ignoring the instruction. N is always 1."""
+    return np.stack([constant_velocity_plan(float(np.hypot(*example_velocity(ex)))) for ex in examples])[:, None]
+
+
+class PipelinePlanner:
+    """Adapter from a ``VegaPipeline`` to the planner protocol.
+
+    Calls ``pipe(images=[history frames per example], instruction=[texts], num_trajectories=N,
+    generator=torch.Generator().manual_seed(seed + call index), **pipe_kwargs)`` and returns
+    ``(out.trajectories, out.selected_index)`` (the latter when the pipeline reports one).
+    """
+
+    def __init__(self, pipe, seed: int = 0, **pipe_kwargs):
+        self.pipe = pipe
+        self.seed = int(seed)
+        self.pipe_kwargs = pipe_kwargs
+        self._calls = 0
+
+    def __call__(self, examples, instructions, num_trajectories: int = 1):
+        import torch
+
+        device = getattr(self.pipe, "device", None)
+        gen_device = device if isinstance(device, torch.device) and device.type == "cuda" else "cpu"
+        generator = torch.Generator(gen_device).manual_seed(self.seed + self._calls)
+        self._calls += 1
+        images = [list(ex["history_images"]) for ex in examples]
+        out = self.pipe(images=images, instruction=list(instructions), num_trajectories=num_trajectories,
+                        generator=generator, **self.pipe_kwargs)
+        traj = getattr(out, "trajectories", None)
+        if traj is None and isinstance(out, (tuple, list)):
+            traj = out[0]
+        if traj is None:
+            raise ValueError("pipe: expected an output with `trajectories` (B, N, 8, 3)")
+        if hasattr(traj, "detach"):
+            traj = traj.detach().float().cpu().numpy()
+        traj = np.asarray(traj, dtype=np.float64)
+        if traj.ndim == 3:  # (B, 8, 3) from a pipeline that drops N = 1
+            traj = traj[:, None]
+        selected = getattr(out, "selected_index", None)
+        if selected is None:
+            return traj
+        if hasattr(selected, "detach"):
+            selected = selected.detach().cpu().numpy()
+        return traj, np.asarray(selected, dtype=np.int64).reshape(-1)

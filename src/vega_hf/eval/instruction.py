@@ -1,0 +1,135 @@
+"""Instruction following and open-loop metrics.
+
+Instruction following: the plan is labelled with the shared rule-based annotator
+(:func:`vega_hf.data.instructions.classify_trajectory`) and the labels are compared with the instruction's
+(speed, turn, lane change). The annotator reads a 2 Hz trajectory with the 4 history poses first; a plan
+covers 4 s (8 poses), so its labels are measured over 4 s while the dataset's labels were measured over the
+5 s future. The expert's own 4 s plan, labelled the same way, shows how much that costs (the expert row of
+the results table is that ceiling).
+
+Diversity: how much plans made for different instructions on the same scene differ (mean pairwise ADE)
+and how many distinct label sets they reach.
+
+Open loop: L2 between plan and ground truth at 1, 2, 3, 4 s (the displacement at that instant, indices
+1, 3, 5, 7 of the 8 poses at 0.5 s), ADE (mean over the 8 poses) and FDE (at 4 s).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from itertools import combinations
+
+import numpy as np
+
+from ..data.instructions import classify_trajectory
+
+AXES = ("speed", "turn", "lane_change")
+L2_TIMES = {"l2_1s": 1, "l2_2s": 3, "l2_3s": 5, "l2_4s": 7}
+
+
+def plan_labels(plan, history=None, velocity=None) -> dict[str, str]:
+    """Labels of one plan: {speed, turn, lane_change}.
+
+    Args:
+        plan: (8, 3) poses at t = 0.5 ... 4.0 s in the ego frame.
+        history: (4, 3) poses at t = -1.5 ... 0 s (row 3 = (0, 0, 0)); zeros when unknown.
+        velocity: (vx, vy) at t0, m/s (used for the current speed when given).
+    """
+    plan = np.asarray(plan, dtype=np.float64)
+    if plan.shape != (8, 3):
+        raise ValueError(f"plan: expected (8, 3) poses, got shape {plan.shape}")
+    hist = np.zeros((4, 3)) if history is None else np.asarray(history, dtype=np.float64)
+    if hist.shape != (4, 3):
+        raise ValueError(f"history: expected (4, 3) poses, got shape {hist.shape}")
+    return classify_trajectory(np.concatenate([hist, plan]), velocity=velocity, current_index=3).as_dict()
+
+
+def label_matches(pred: dict, target: dict) -> dict[str, float]:
+    """Per-axis agreement (1.0 / 0.0) and ``all`` (every axis agrees)."""
+    out = {axis: float(pred[axis] == target[axis]) for axis in AXES}
+    out["all"] = float(all(out[a] == 1.0 for a in AXES))
+    return out
+
+
+def instruction_accuracy(preds, targets, intents=None) -> dict:
+    """Accuracy of predicted labels against instruction labels, per axis, overall and per intent.
+
+    Args:
+        preds, targets: sequences of {speed, turn, lane_change} dicts.
+        intents: optional sequence of intent names (sim) to group by.
+    Returns:
+        {"speed", "turn", "lane_change", "all": float, "per_intent": {intent: {"all": float, "n": int}}}
+    """
+    if len(preds) != len(targets):
+        raise ValueError(f"preds and targets: expected equal lengths, got {len(preds)} and {len(targets)}")
+    if not preds:
+        return {axis: float("nan") for axis in AXES + ("all",)} | {"per_intent": {}}
+    matches = [label_matches(p, t) for p, t in zip(preds, targets)]
+    out = {k: float(np.mean([m[k] for m in matches])) for k in AXES + ("all",)}
+    groups = defaultdict(list)
+    for m, intent in zip(matches, intents if intents is not None else [""] * len(matches)):
+        groups[intent or "(none)"].append(m["all"])
+    out["per_intent"] = {k: {"all": float(np.mean(v)), "n": len(v)} for k, v in sorted(groups.items())}
+    return out
+
+
+def open_loop_errors(pred, target) -> dict[str, np.ndarray]:
+    """L2 at 1/2/3/4 s, ADE and FDE (metres) per plan.
+
+    Args:
+        pred, target: (B, 8, 3) or (8, 3) poses at 0.5 s.
+    Returns:
+        dict of (B,) arrays: l2_1s, l2_2s, l2_3s, l2_4s, ade, fde.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    if pred.shape != target.shape or pred.shape[-2:] != (8, 3):
+        raise ValueError(f"pred and target: expected equal (B, 8, 3) shapes, got {pred.shape} and {target.shape}")
+    d = np.linalg.norm(pred[..., :2] - target[..., :2], axis=-1).reshape(-1, 8)
+    out = {name: d[:, i] for name, i in L2_TIMES.items()}
+    out["ade"] = d.mean(-1)
+    out["fde"] = d[:, -1]
+    return out
+
+
+def plan_diversity(plans_by_instruction) -> dict[str, float]:
+    """How much plans for different instructions on one scene differ.
+
+    Args:
+        plans_by_instruction: (K, 8, 3) one plan per instruction, K >= 2.
+    Returns:
+        {"pairwise_ade": mean over pairs of the mean pose distance (m), "pairwise_fde": same at 4 s}
+    """
+    plans = np.asarray(plans_by_instruction, dtype=np.float64)
+    if plans.ndim != 3 or plans.shape[1:] != (8, 3) or len(plans) < 2:
+        raise ValueError(f"plans_by_instruction: expected (K >= 2, 8, 3), got shape {plans.shape}")
+    pairs = list(combinations(range(len(plans)), 2))
+    d = np.stack([np.linalg.norm(plans[i, :, :2] - plans[j, :, :2], axis=-1) for i, j in pairs])
+    return {"pairwise_ade": float(d.mean()), "pairwise_fde": float(d[:, -1].mean())}
+
+
+def scene_diversity(tokens, plans, labels) -> dict[str, float]:
+    """Diversity over a split: group examples by scene token and average over scenes with >= 2 instructions.
+
+    Args:
+        tokens: (B,) scene tokens; plans: (B, 8, 3) selected plans; labels: (B,) predicted label dicts.
+    Returns:
+        {"scenes": n, "pairwise_ade", "pairwise_fde", "distinct_label_fraction": mean of
+        (#distinct predicted label sets / #instructions) per scene}
+    """
+    groups = defaultdict(list)
+    for i, tok in enumerate(tokens):
+        groups[tok].append(i)
+    ade, fde, distinct = [], [], []
+    for idx in groups.values():
+        if len(idx) < 2:
+            continue
+        d = plan_diversity(np.asarray(plans)[idx])
+        ade.append(d["pairwise_ade"])
+        fde.append(d["pairwise_fde"])
+        distinct.append(len({tuple(labels[i][a] for a in AXES) for i in idx}) / len(idx))
+    if not ade:
+        return {"scenes": 0, "pairwise_ade": float("nan"), "pairwise_fde": float("nan"),
+                "distinct_label_fraction": float("nan")}
+    return {"scenes": len(ade), "pairwise_ade": float(np.mean(ade)), "pairwise_fde": float(np.mean(fde)),
+            "distinct_label_fraction": float(np.mean(distinct))}

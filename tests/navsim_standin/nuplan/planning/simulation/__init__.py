@@ -1,0 +1,1 @@
+"""STAND-IN (tests/navsim_standin/README.md)."""
