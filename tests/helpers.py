@@ -1,0 +1,90 @@
+"""Shared test factories: a real small tokenizer trained offline, the tiny Vega config / model, a tiny FLUX-style
+diffusers AutoencoderKL, and random training samples. Nothing here touches the network or a hub."""
+
+from __future__ import annotations
+
+import torch
+
+from vega_hf.configuration_vega import DEFAULT_INSTRUCTION, PROMPT_TEMPLATE, VegaConfig
+from vega_hf.modeling_vega import VegaModel
+from vega_hf.processing_inputs import train_tokenizer
+from vega_hf.processing_vega import build_training_sample, pack, select_future_index
+
+INSTRUCTIONS = [
+    DEFAULT_INSTRUCTION,
+    "Turn left at the next intersection.",
+    "Turn right and keep a safe distance.",
+    "Slow down and stop behind the car ahead.",
+    "Change to the left lane, then accelerate.",
+    "Keep the current lane and speed.",
+    "Go straight through the intersection.",
+    "Overtake the slow vehicle when it is safe.",
+]
+
+
+def tiny_tokenizer(vocab_size: int = 320):
+    """A byte-level BPE tokenizer trained on the prompt template and a few instructions (ids 0..6 = markers)."""
+    corpus = [PROMPT_TEMPLATE.format(instruction=i) for i in INSTRUCTIONS] + INSTRUCTIONS
+    return train_tokenizer(corpus * 2, vocab_size=vocab_size)
+
+
+def tiny_config(**overrides) -> VegaConfig:
+    return VegaConfig.tiny(**overrides)
+
+
+def tiny_model(seed: int = 0, attn_implementation: str = "eager", **overrides) -> VegaModel:
+    """A randomly initialised tiny VegaModel (deterministic in ``seed``), in eval mode."""
+    torch.manual_seed(seed)
+    config = tiny_config(**overrides)
+    config._attn_implementation = attn_implementation
+    return VegaModel(config).eval()
+
+
+def tiny_vae(seed: int = 0):
+    """diffusers AutoencoderKL with the FLUX layout scaled down: 16 latent channels, no quant convs, 8x
+    downsampling (4 blocks), scale / shift of FLUX."""
+    from diffusers import AutoencoderKL
+
+    torch.manual_seed(seed)
+    return AutoencoderKL(
+        in_channels=3, out_channels=3, latent_channels=16, block_out_channels=(8, 16, 16, 16),
+        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
+        layers_per_block=1, norm_num_groups=8, use_quant_conv=False, use_post_quant_conv=False,
+        scaling_factor=0.3611, shift_factor=0.1159, sample_size=64,
+    ).eval()
+
+
+def random_inputs(config: VegaConfig, generator: torch.Generator, frames: int | None = None) -> dict:
+    """Random model inputs of one sample at the config's image sizes (16:9 frames)."""
+    frames = config.frames_per_sequence if frames is None else frames
+    vae_w = config.vae_image_max_size // config.vae_stride * config.latent_patch_size  # latent width
+    vae_h = max(config.latent_patch_size, vae_w * 9 // 16 // config.latent_patch_size * config.latent_patch_size)
+    p = config.vision_config.patch_size
+    vit_w = config.vit_image_max_size // p * p
+    vit_h = max(p, round(vit_w * 9 / 16 / p) * p)
+    out = {
+        "history_latents": torch.randn(frames, config.latent_channels, vae_h, vae_w, generator=generator),
+        "history_pixels": torch.rand(frames, 3, vit_h, vit_w, generator=generator) * 2 - 1,
+        "target_actions": torch.randn(config.action_horizon, config.action_dim, generator=generator),
+        "past_actions": None,
+        "future_latent": None,
+    }
+    if config.history_actions == "interleave":
+        out["past_actions"] = torch.randn(frames - 1, config.action_dim, generator=generator)
+    if config.world_model != "none":
+        out["future_latent"] = torch.randn(config.latent_channels, vae_h, vae_w, generator=generator)
+    return out
+
+
+def training_batch(config: VegaConfig, tokenizer, num_samples: int = 2, seed: int = 0,
+                   condition_dropout: bool = True):
+    """A packed batch of random training samples (instructions cycle through INSTRUCTIONS)."""
+    g = torch.Generator().manual_seed(seed)
+    samples = []
+    for i in range(num_samples):
+        inputs = random_inputs(config, g)
+        samples.append(build_training_sample(
+            config, tokenizer, instruction=INSTRUCTIONS[i % len(INSTRUCTIONS)],
+            future_index=select_future_index(config, g) if config.world_model != "none" else None,
+            generator=g, condition_dropout=condition_dropout, **inputs))
+    return pack(samples, config)
