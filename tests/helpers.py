@@ -5,27 +5,17 @@ from __future__ import annotations
 
 import torch
 
-from vega_hf.configuration_vega import DEFAULT_INSTRUCTION, PROMPT_TEMPLATE, VegaConfig
+from vega_hf.configuration_vega import VegaConfig
 from vega_hf.modeling_vega import VegaModel
-from vega_hf.processing_inputs import train_tokenizer
 from vega_hf.processing_vega import build_training_sample, pack, select_future_index
+from vega_hf.tokenization import SAMPLE_INSTRUCTIONS, offline_tokenizer
 
-INSTRUCTIONS = [
-    DEFAULT_INSTRUCTION,
-    "Turn left at the next intersection.",
-    "Turn right and keep a safe distance.",
-    "Slow down and stop behind the car ahead.",
-    "Change to the left lane, then accelerate.",
-    "Keep the current lane and speed.",
-    "Go straight through the intersection.",
-    "Overtake the slow vehicle when it is safe.",
-]
+INSTRUCTIONS = list(SAMPLE_INSTRUCTIONS)
 
 
 def tiny_tokenizer(vocab_size: int = 320):
     """A byte-level BPE tokenizer trained on the prompt template and a few instructions (ids 0..6 = markers)."""
-    corpus = [PROMPT_TEMPLATE.format(instruction=i) for i in INSTRUCTIONS] + INSTRUCTIONS
-    return train_tokenizer(corpus * 2, vocab_size=vocab_size)
+    return offline_tokenizer(vocab_size)
 
 
 def tiny_config(**overrides) -> VegaConfig:

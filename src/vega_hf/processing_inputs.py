@@ -64,6 +64,7 @@ def resize_image(image, max_size: int, stride: int) -> torch.Tensor:
 
 def preprocess_frames(images, config: VegaConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """K frames -> (VAE input pixels (K, 3, Hv, Wv), ViT pixels (K, 3, Ht, Wt)), both in [-1, 1]."""
+    images = [to_float_image(im) for im in images]  # decode each full-size frame once, resize it twice
     vae = torch.stack([resize_image(im, config.vae_image_max_size, config.vae_stride) for im in images])
     vit = torch.stack([resize_image(im, config.vit_image_max_size, config.vision_config.patch_size) for im in images])
     return vae, vit
