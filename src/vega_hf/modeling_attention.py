@@ -140,8 +140,13 @@ class VegaDecoderLayer(GradientCheckpointingLayer):
         """
         c = self.config
         heads, kv_heads, d = c.num_attention_heads, c.num_key_value_heads, c.head_dim
-        parts = [self.experts[n].qkv(h, heads, kv_heads, d) for n, h in zip(routing.names, hidden)]
-        # Scatter the expert groups into sequence order: (L, heads, d) -> (1, heads, L, d).
+        # At inference an expert without tokens in this chunk (e.g. und and gen during action denoising) is
+        # skipped. With grads on it still runs on its empty group, so DDP sees every parameter used.
+        active = [h.shape[0] > 0 or torch.is_grad_enabled() for h in hidden]
+        parts = [self.experts[n].qkv(h, heads, kv_heads, d)
+                 for n, h, a in zip(routing.names, hidden, active) if a]
+        # Scatter the expert groups into sequence order: (L, heads, d) -> (1, heads, L, d). Skipped groups are
+        # empty, so dropping them from the concatenation leaves routing.inverse valid.
         q, k, v = (torch.cat([p[i] for p in parts])[routing.inverse].transpose(0, 1)[None] for i in range(3))
         cos, sin = position_embeddings
         q, k = apply_rotary_pos_emb(q, k, cos, sin)
@@ -149,5 +154,6 @@ class VegaDecoderLayer(GradientCheckpointingLayer):
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
         attn = self.self_attn(q, k, v, attention_mask)[0].reshape(q.shape[2], heads * d)  # (L, H * d)
-        out = tuple(self.experts[n].finish(h, attn[idx]) for n, h, idx in zip(routing.names, hidden, routing.index))
+        out = tuple(self.experts[n].finish(h, attn[idx]) if a else h
+                    for n, h, idx, a in zip(routing.names, hidden, routing.index, active))
         return (*out, new_kv) if return_kv else out
