@@ -1,0 +1,85 @@
+"""The InstructSceneSim builder: schema, splits, num_proc, streaming, determinism; Scene.to_examples."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vega_hf.data.instructions import DEFAULT_INSTRUCTION, classify_trajectory
+from vega_hf.data.schema import INSTRUCTION_SOURCES, example_features
+from vega_hf.sim import SceneGeometry, SimConfig, generate_scene
+from vega_hf.sim.dataset import InstructSceneSim, InstructSceneSimConfig
+
+SIZES = {"num_train_scenes": 3, "num_test_scenes": 2}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    b1 = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path_factory.mktemp("c1")), **SIZES)
+    b1.download_and_prepare(num_proc=2)
+    b2 = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path_factory.mktemp("c2")), **SIZES)
+    b2.download_and_prepare(num_proc=1)
+    return b1, b2
+
+
+def _row_key(r):
+    return (r["token"], r["instruction"], np.asarray(r["poses"]).tobytes(), r["history_images"][0].tobytes(),
+            r["future_images"][7].tobytes())
+
+
+def test_features_splits_and_rows(built):
+    ds = built[0].as_dataset()
+    assert ds["train"].features == example_features() and ds["test"].features == example_features()
+    train, test = ds["train"], ds["test"]
+    assert {r for r in train["scene_id"]} == {f"sim-{s}" for s in range(3)}
+    assert {r for r in test["scene_id"]} == {f"sim-{10_000_000 + s}" for s in range(2)}
+    assert not set(train["token"]) & set(test["token"])
+    row = train[0]
+    assert len(row["history_images"]) == 4 and len(row["future_images"]) == 8
+    assert row["history_images"][0].size == (64, 36)
+    poses = np.asarray(row["poses"])
+    assert poses.shape == (14, 3) and np.allclose(poses[3], 0.0)
+    assert row["instruction_source"] in INSTRUCTION_SOURCES and row["instruction"]
+    assert row["camera"]["image_size"] == [64, 36]
+    geometry = SceneGeometry.from_json(row["geometry"])
+    assert geometry.token == row["token"]
+    assert np.allclose(geometry.routes[row["intent"]].reference_plan, poses[4:12], atol=2e-3)
+    # labels are the annotator's, recomputed from the stored poses and ego velocity
+    for r in train:
+        labels = classify_trajectory(np.asarray(r["poses"]), velocity=r["ego_status"]["velocity"])
+        assert labels.as_dict() == r["labels"]
+
+
+def test_num_proc_and_streaming_give_the_same_rows(built):
+    a = built[0].as_dataset("train")
+    b = built[1].as_dataset("train")
+    assert [_row_key(r) for r in a] == [_row_key(r) for r in b]
+    streamed = list(built[0].as_streaming_dataset("train"))
+    assert [r["token"] for r in streamed] == a["token"]
+    assert [r["instruction"] for r in streamed] == a["instruction"]
+
+
+def test_scene_examples_mixture_and_default_row():
+    cfg = SimConfig(image_width=32, image_height=18, instruction_mix={"sim": 1.0})
+    scene = generate_scene(4, cfg)
+    rows = scene.to_examples(include_default=True)
+    assert len(rows) == len(scene.intents) + 1
+    assert [r["intent"] for r in rows[:-1]] == scene.intents
+    assert all(r["instruction_source"] == "sim" for r in rows[:-1])
+    last = rows[-1]
+    assert last["instruction_source"] == "default" and last["instruction"] == DEFAULT_INSTRUCTION
+    assert last["intent"] == scene.default_intent
+    assert np.allclose(last["poses"][4:], scene.default_future)
+    assert len({r["token"] for r in rows}) == len(rows)
+    again = generate_scene(4, cfg).to_examples(include_default=True)
+    assert [r["instruction"] for r in again] == [r["instruction"] for r in rows]
+    json.loads(rows[0]["geometry"])
+    rb = generate_scene(4, SimConfig(instruction_mix={"rule_based": 1.0})).to_examples(render=False)
+    assert all(r["instruction_source"] == "rule_based" for r in rb) and rb[0]["history_images"] == []
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="overlap"):
+        InstructSceneSimConfig(name="x", num_train_scenes=10, test_seed_start=5)
+    with pytest.raises(ValueError, match="image_width"):
+        InstructSceneSimConfig(name="x", sim={"image_width": 2})
