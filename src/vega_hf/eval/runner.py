@@ -4,7 +4,8 @@ A *method* is a planner (see :mod:`vega_hf.eval.baselines` for the protocol) plu
 the example's own, or the default instruction (the baseline that shows what the instruction adds). Each
 method's chosen plan per example is scored with the PDM scorer on the example's ``geometry`` (against the
 route of the example's intent; "default" when the intent has no route), labelled with the rule-based
-annotator and compared with the ground-truth future.
+annotator and compared with the labels of the ground-truth future over the same 4 s horizon (the
+instruction describes that future; its stored labels, read off 5 s, are kept as ``instr_<axis>``).
 
 Selection among N plans: ``select="first"`` takes the planner's own choice (its ``selected_index``) or plan
 0; ``select="pdm"`` takes the best of the N by the PDM scorer, which reads the scene's ground-truth
@@ -129,8 +130,14 @@ def _choose(plans_i, prim, planner_choice, config: EvalConfig):
 
 def _example_row(method: Method, ex, instruction, plan, idx, selection, pdm_row, n) -> dict:
     poses = example_poses(ex)
-    pred = plan_labels(plan, poses[:4], example_velocity(ex))
-    target = dict(ex.get("labels") or {})
+    velocity = example_velocity(ex)
+    pred = plan_labels(plan, poses[:4], velocity)
+    # The instruction's labels were read off the 5 s ground-truth future (14 poses), but a plan covers 4 s:
+    # a stop that completes at +4.5 s is still "decelerate" over 4 s. Compare like with like: the target is
+    # the label of the ground-truth future over the plan horizon (the expert then scores 100 % by
+    # construction); the dataset's 5 s labels are kept in the row as instr_<axis>.
+    stored = dict(ex.get("labels") or {})
+    target = plan_labels(poses[4:12], poses[:4], velocity) if np.isfinite(poses).all() else stored
     row = {
         "method": method.name, "token": ex.get("token", ""), "scene_id": ex.get("scene_id", ""),
         "intent": ex.get("intent", ""), "instruction_source": ex.get("instruction_source", ""),
@@ -140,6 +147,7 @@ def _example_row(method: Method, ex, instruction, plan, idx, selection, pdm_row,
     for axis in AXES:
         row[f"pred_{axis}"] = pred[axis]
         row[f"target_{axis}"] = target.get(axis, "")
+        row[f"instr_{axis}"] = stored.get(axis, "")
     matches = label_matches(pred, target) if set(AXES) <= set(target) else {k: math.nan for k in AXES + ("all",)}
     row.update({f"match_{k}": v for k, v in matches.items()})
     errors = open_loop_errors(plan[None], poses[4:12][None])
