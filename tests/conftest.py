@@ -10,7 +10,9 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+# One intra-op thread: the test models are tiny, and with two OpenMP threads any other busy process on a
+# 2-core machine makes each op spin-wait (measured: 22 ms vs 3.2 s per tiny training step).
+torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)
