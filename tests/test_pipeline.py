@@ -15,15 +15,6 @@ from vega_hf.processing_vega import (build_context, clean_action_block, noisy_ac
                                      normalise, pack, patchify, unpatchify)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny matmuls on a shared 2-core machine are ~20x faster single-threaded (no thread handoff).
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def tok():
     return tiny_tokenizer()

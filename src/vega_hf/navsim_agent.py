@@ -29,14 +29,13 @@ from __future__ import annotations
 
 import inspect
 import logging
-import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .data.instructions import DEFAULT_INSTRUCTION
+from .io_utils import atomic_open
 
 logger = logging.getLogger(__name__)
 
@@ -231,13 +230,6 @@ def write_submission(predictions: dict, path, team_name: str, authors, email: st
                   "predictions": [out]}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(submission, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as f:
+        pickle.dump(submission, f)
     return path

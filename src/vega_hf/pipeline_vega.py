@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import operator
 import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +34,7 @@ from diffusers.image_processor import VaeImageProcessor
 from diffusers.utils import BaseOutput, logging
 from diffusers.utils.torch_utils import randn_tensor
 
+from .io_utils import atomic_write_text
 from .modeling_vega import VegaModel
 from .pipeline_guidance import guide_actions, guide_image, make_scheduler
 from .pipeline_inputs import (OUTPUT_TYPES, check_generator, check_noise, check_positive, check_request, check_scale,
@@ -374,12 +374,4 @@ def _check_index(value, n: int) -> int:
 
 def _atomic_write(path: str, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same directory and ``os.replace``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=os.path.dirname(path) or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text)

@@ -11,28 +11,17 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
+
+from ..io_utils import atomic_write_text
 
 PDM_SHOWN = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "lk", "hc", "ec", "pdms", "epdms")
 OPEN_LOOP_SHOWN = ("l2_1s", "l2_2s", "l2_3s", "l2_4s", "ade", "fde")
 
 
 def write_text_atomic(path, text: str) -> Path:
-    """Write ``text`` to ``path`` via a temporary file in the same directory and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write ``text`` atomically (temporary file in the same folder, then ``os.replace``)."""
+    return atomic_write_text(path, text)
 
 
 def rows_to_csv(rows: list[dict]) -> str:

@@ -3,10 +3,10 @@ and a bird's-eye view with every intent's future drawn (colours match the captio
 
 from __future__ import annotations
 
-import os
-import tempfile
 
 from PIL import Image, ImageDraw
+
+from vega_hf.io_utils import atomic_open
 
 from vega_hf.sim.bev import intent_color
 
@@ -41,16 +41,6 @@ def preview_image(scene, bev_size: int = 440, columns: int = 4) -> Image.Image:
 def save_preview(scene, path: str, **kwargs) -> str:
     """Write the preview PNG atomically (temp file in the same directory, then ``os.replace``)."""
     img = preview_image(scene, **kwargs)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            img.save(f, format="PNG", optimize=True)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_open(path, "wb") as f:
+        img.save(f, format="PNG", optimize=True)
     return path

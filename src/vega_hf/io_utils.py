@@ -1,0 +1,53 @@
+"""Atomic file writing: nothing half-written is ever left at the destination path.
+
+Every writer in the package goes through :func:`atomic_open`: it writes to a temporary file in the
+destination's folder (same filesystem, so the final ``os.replace`` is atomic), and removes the temporary on
+any error, so a crash leaves either the old file or the new one.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: str | None = None):
+    """Open a temporary sibling of ``path`` for writing; on success it replaces ``path``.
+
+    Args:
+        path: destination file; its folder is created if missing.
+        mode: "wb" or "w" (text; pass ``encoding``).
+    Yields:
+        the open file object.
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"mode must be 'wb' or 'w', got {mode!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, encoding=encoding, newline=newline) as f:
+            yield f
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; give the file ordinary permissions
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+    return Path(path)
+
+
+def atomic_write_text(path, text: str, encoding: str = "utf-8") -> Path:
+    """Write ``text`` to ``path`` atomically (no newline translation); returns the path."""
+    with atomic_open(path, "w", encoding=encoding, newline="") as f:
+        f.write(text)
+    return Path(path)
