@@ -9,6 +9,7 @@ from helpers import INSTRUCTIONS, random_inputs, tiny_config, tiny_model, tiny_t
 from transformers import AutoModel, SiglipVisionModel
 
 from vega_hf import VegaConfig, VegaModel
+from vega_hf.modeling_attention import GroupedMask
 from vega_hf.modeling_embeddings import encode_vit_patches, sincos_1d, sincos_2d_table, timestep_embedding
 from vega_hf.processing_inputs import grid_position_ids, patchify
 from vega_hf.processing_vega import (build_context, clean_action_block, join, noisy_action_block,
@@ -121,6 +122,8 @@ def test_cached_chunks_equal_uncached_forward(tok, impl):
                 assert torch.equal(chunk.action_tokens, repacked.action_tokens)
                 assert torch.equal(chunk.action_timesteps, repacked.action_timesteps)
             cached = model.forward_chunk(chunk, cache)
+            # Each context sees only its own prefix: the chunk runs the grouped (column-skipping) attention.
+            assert isinstance(model._attention_mask(chunk.attention_mask, cache.length), GroupedMask)
             full = join(prefix, chunk)
             ref_out = model.forward_packed(full)
             ref_act, _ = model.predictions(ref_out, full)

@@ -66,6 +66,37 @@ class ExpertRouting:
         return cls(names=names, index=index, inverse=torch.argsort(perm), row=row)
 
 
+@dataclass
+class GroupedMask:
+    """A chunk-vs-cache mask split by what the rows see, so attention skips the columns a group never sees.
+
+    A chunk run against a cache (denoising steps) usually mixes contexts that see very different parts of the
+    prefix (the no-image context sees only the instruction). ``groups`` holds, per group of chunk rows that share
+    one prefix visibility pattern, ``(rows (n,), cols (m,), mask (1, 1, n, m))``: attention of those rows over
+    just their visible columns. Exactly equal to the dense masked attention (masked columns have zero weight).
+    """
+
+    groups: list[tuple[torch.Tensor, torch.Tensor | slice, torch.Tensor]]
+
+    @classmethod
+    def from_dense(cls, mask: torch.Tensor, prefix_length: int, min_saving: float = 0.25) -> "GroupedMask | None":
+        """(L, P + L) bool -> GroupedMask, or None when grouping would save < ``min_saving`` of the work."""
+        patterns, group_of = torch.unique(mask[:, :prefix_length], dim=0, return_inverse=True)
+        groups, work = [], 0
+        for g in range(len(patterns)):
+            rows = torch.nonzero(group_of == g).squeeze(1)
+            cols = torch.nonzero(mask[rows].any(0)).squeeze(1)
+            lo, hi = int(cols[0]), int(cols[-1]) + 1
+            if hi - lo <= 1.25 * len(cols):  # nearly contiguous: a slice is a view, no gather per layer
+                cols = slice(lo, hi)
+            sub = mask[rows][:, cols]
+            groups.append((rows, cols, sub[None, None]))
+            work += sub.numel()
+        if work > (1.0 - min_saving) * mask.numel():
+            return None
+        return cls(groups)
+
+
 class VegaExpertBlock(nn.Module):
     """One expert's weights in one decoder layer (Qwen2 layout + per-head q/k RMSNorm before RoPE)."""
 
@@ -133,7 +164,8 @@ class VegaDecoderLayer(GradientCheckpointingLayer):
         Args:
             hidden: one (N_e, D_e) tensor per expert, in ``routing.names`` order.
             position_embeddings: RoPE (cos, sin), each (1, L, d).
-            attention_mask: the backend's mask over (L, P + L) (bool (1, 1, L, P + L) or a flex BlockMask).
+            attention_mask: the backend's mask over (L, P + L) (bool (1, 1, L, P + L), a flex BlockMask, or a
+                :class:`GroupedMask` for a chunk run against a cache).
             prefix_kv: cached (key, value) of P prefix tokens, each (1, G, P, d), RoPE applied; not modified.
         Returns:
             the per-expert hidden states, plus this chunk's (key, value) (1, G, L, d) when ``return_kv``.
@@ -153,7 +185,13 @@ class VegaDecoderLayer(GradientCheckpointingLayer):
         new_kv = (k, v)
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
-        attn = self.self_attn(q, k, v, attention_mask)[0].reshape(q.shape[2], heads * d)  # (L, H * d)
+        if isinstance(attention_mask, GroupedMask):
+            attn = q.new_empty(q.shape[2], heads * d)
+            for rows, cols, m in attention_mask.groups:
+                out = self.self_attn(q[:, :, rows], k[:, :, cols], v[:, :, cols], m)[0]
+                attn[rows] = out.reshape(len(rows), heads * d)
+        else:
+            attn = self.self_attn(q, k, v, attention_mask)[0].reshape(q.shape[2], heads * d)  # (L, H * d)
         out = tuple(self.experts[n].finish(h, attn[idx]) if a else h
                     for n, h, idx, a in zip(routing.names, hidden, routing.index, active))
         return (*out, new_kv) if return_kv else out

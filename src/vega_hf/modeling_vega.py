@@ -31,7 +31,7 @@ from transformers.models.qwen2.modeling_qwen2 import Qwen2RMSNorm, Qwen2RotaryEm
 from transformers.utils import ModelOutput
 
 from .configuration_vega import EXPERT_NAMES, VegaConfig
-from .modeling_attention import ExpertRouting, VegaDecoderLayer
+from .modeling_attention import ExpertRouting, GroupedMask, VegaDecoderLayer
 from .modeling_embeddings import VegaConnector, VegaPositionTable, VegaTimestepEmbedder, encode_vit_patches
 from .processing_packing import PackedSequence, PrefixState, extend_prefix_state
 
@@ -189,8 +189,13 @@ class VegaModel(VegaPreTrainedModel):
             hidden.append(torch.cat([v for _, v in sources[n]])[torch.argsort(routing.row[positions])])
         return hidden
 
-    def _attention_mask(self, mask: torch.Tensor):
-        """(L, P + L) bool -> the backend's form: (1, 1, L, P + L) bool, or a BlockMask for flex_attention."""
+    def _attention_mask(self, mask: torch.Tensor, prefix_length: int = 0):
+        """(L, P + L) bool -> the backend's form: (1, 1, L, P + L) bool, a BlockMask for flex_attention, or,
+        for a chunk against a cache, a :class:`GroupedMask` when most prefix columns are hidden from most rows."""
+        if prefix_length and self.config._attn_implementation != "flex_attention":
+            grouped = GroupedMask.from_dense(mask, prefix_length)
+            if grouped is not None:
+                return grouped
         if self.config._attn_implementation == "flex_attention":
             from torch.nn.attention.flex_attention import create_block_mask
 
@@ -221,7 +226,7 @@ class VegaModel(VegaPreTrainedModel):
         hidden = self.embed(packed, routing)
         ref = self.embed_tokens.weight
         position_embeddings = self.rotary_emb(ref, packed.position_ids[None])
-        mask = self._attention_mask(packed.attention_mask)
+        mask = self._attention_mask(packed.attention_mask, 0 if cache is None else cache.length)
         new_kv = []
         for i, layer in enumerate(self.layers):
             out = layer(*hidden, routing=routing, position_embeddings=position_embeddings, attention_mask=mask,
