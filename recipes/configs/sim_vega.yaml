@@ -1,0 +1,64 @@
+# The embedded model (src/vega_hf/assets/vega-sim): a small Vega trained on InstructScene-Sim on a 2-core
+# CPU in about half an hour, after recipes/train_sim.sh has built its tokenizer and VAE.
+#   bash recipes/train_sim.sh            (tokenizer -> VAE -> this recipe -> export -> evaluate)
+# Departures from the paper recipe, and why:
+# - a small model from scratch (no BAGEL to start from): width 128 (act expert 64), 4 layers, a 2-layer
+#   SigLIP; images at 128 px (VAE: 128x64 -> 8x4 latent tokens; ViT: 112x56 -> 8x4 patches);
+# - lr 1e-3 with 300 warm-up steps: a randomly initialised model trained for a few thousand steps needs a
+#   far larger rate than fine-tuning a 7B (2e-5, 2500 warm-up steps, 200k steps);
+# - EMA decay 0.998 (averaging horizon ~500 steps): 0.9999 averages over ~10k steps, longer than the whole
+#   run, so the exported EMA would still be mostly the random initialisation;
+# - 8 samples per step on one process (2 packs of 4), not 1 per GPU on 8 GPUs.
+model:
+  preset: small
+  attn_implementation: sdpa
+  config:
+    num_hidden_layers: 4
+    num_attention_heads: 4
+    num_key_value_heads: 2
+    head_dim: 32
+    vocab_size: 1024
+    max_position_embeddings: 4096
+    und_config: {hidden_size: 128, intermediate_size: 512}
+    gen_config: {hidden_size: 128, intermediate_size: 512}
+    act_config: {hidden_size: 64, intermediate_size: 256}
+    vision_config: {hidden_size: 64, intermediate_size: 128, num_hidden_layers: 2, num_attention_heads: 2,
+                    image_size: 224, patch_size: 14, hidden_act: gelu_pytorch_tanh, layer_norm_eps: 1.0e-6,
+                    vision_use_head: false}
+    latent_channels: 16
+    max_latent_size: 16
+    vae_image_max_size: 128
+    vit_image_max_size: 112
+    max_instruction_tokens: 64
+tokenizer:
+  path: outputs/vega-sim/tokenizer
+vae:
+  path: outputs/vega-sim/vae
+# recipes/train_sim.sh saves InstructScene-Sim "default" (2000 train + 200 test scenes) here first.
+data:
+  source: disk
+  path: outputs/vega-sim/sim
+  split: train
+training:
+  seed: 0
+  max_steps: 3000
+  batch_size: 8
+  gradient_accumulation_steps: 2
+  log_every: 25
+  checkpoint_every: 500
+  keep_checkpoints: 1
+  output_dir: outputs/vega-sim/run
+optim:
+  lr: 1.0e-3
+schedule:
+  name: constant_with_warmup
+  warmup_steps: 300
+ema:
+  decay: 0.998
+export:
+  name: vega-sim
+  dir: src/vega_hf/assets/vega-sim
+  model_card: model_cards/vega-sim.md
+  notes: >-
+    Small model trained from scratch on InstructScene-Sim for the demo; the recipe departs from the paper's
+    optimiser settings (see recipes/configs/sim_vega.yaml).

@@ -1,0 +1,164 @@
+"""Recipes: every YAML runs two steps on the tiny model; a 2-process CPU run matches the single-process run;
+the accelerate launcher configs are valid."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from vega_hf.training_config import load_train_config, read_yaml
+from vega_hf.training_loop import Trainer
+from vega_hf.training_testing import synthetic_rows, tiny_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
+LAUNCHERS = sorted((ROOT / "recipes" / "accelerate").glob("*.yaml"))
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("synthetic") / "rows"
+    synthetic_rows(8).save_to_disk(str(path))
+    return str(path)
+
+
+def _log(path) -> list[dict]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines()]
+
+
+def test_the_expected_configs_exist():
+    names = {p.stem for p in CONFIGS}
+    want = {"sim_tiny", "vega_7b_navsim", "lora", "ablation_no_world_model", "ablation_next_frame",
+            "ablation_random_frame", "ablation_planner_und", "ablation_planner_gen", "ablation_interleave_2",
+            "ablation_interleave_4", "ablation_interleave_6", "sim_vega", "sim_vega_no_world_model"}
+    assert want <= names, want - names
+    assert {"cpu", "single_gpu", "multi_gpu_ddp", "fsdp_8gpu", "deepspeed_zero3"} <= {p.stem for p in LAUNCHERS}
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_every_config_runs_two_steps_on_the_tiny_model(path, data_path, tmp_path):
+    raw = read_yaml(path)
+    lora = bool((raw.get("lora") or {}).get("enabled"))
+    extra = ["export.enabled=true"] if lora else []  # the LoRA export (adapter + merged pipeline) is checked below
+    cfg = load_train_config(path, tiny_overrides(data_path, str(tmp_path), (raw.get("model") or {}).get("config"))
+                            + extra)
+    trainer = Trainer(cfg)
+    switches = (raw.get("model") or {}).get("config") or {}
+    for key in ("world_model", "planner_expert", "history_actions", "interleave_length"):
+        if key in switches:
+            assert getattr(trainer.config, key) == switches[key]  # the ablation switch reached the model
+    result = trainer.run()
+    assert result.state.step == 2
+    log = _log(tmp_path / "train_log.jsonl")
+    assert [r["step"] for r in log] == [1, 2] and all(r["loss"] == r["loss"] for r in log)
+    assert (trainer.config.world_model == "none") == all(r["image_loss"] != r["image_loss"] for r in log)
+    if lora:
+        from peft import PeftModel
+
+        from vega_hf.pipeline_vega import VegaPipeline
+
+        assert 0 < trainer.param_counts["trainable"] < trainer.param_counts["total"] / 2
+        pipe = VegaPipeline.from_pretrained(result.export_dir)  # merged EMA weights
+        from vega_hf.training import build_model
+
+        base = build_model(cfg)  # the frozen base: the same seeded initialisation
+        adapter = PeftModel.from_pretrained(base, str(Path(result.export_dir) / "lora_adapter"))
+        # The saved adapter holds the EMA of the adapter weights; merged, it gives the exported model.
+        merged = dict(adapter.merge_and_unload().named_parameters())
+        for name, p in pipe.model.named_parameters():
+            torch.testing.assert_close(p, merged[name], atol=1e-6, rtol=1e-5)
+
+
+def test_two_process_cpu_run_matches_single_process(data_path, tmp_path):
+    """Same global batch of 2: one process with 2 samples (2 forward passes) vs 2 processes with 1 each."""
+    common = tiny_overrides(data_path, "", steps=3)
+    common = [o for o in common if not o.startswith("training.output_dir")] + [
+        "training.gradient_accumulation_steps=1", "optim.lr=1e-2", "schedule.warmup_steps=0"]
+    single = load_train_config(None, common + [f"training.output_dir={tmp_path / 'single'}",
+                                               "training.batch_size=2", "training.gradient_accumulation_steps=2"])
+    Trainer(single).run()
+    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false",
+           "PYTHONPATH": str(ROOT / "src")}
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29533",
+           str(ROOT / "recipes" / "finetune.py"), "--config", str(ROOT / "recipes" / "configs" / "sim_tiny.yaml"),
+           *common, f"training.output_dir={tmp_path / 'multi'}", "training.batch_size=1"]
+    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    one, two = _log(tmp_path / "single" / "train_log.jsonl"), _log(tmp_path / "multi" / "train_log.jsonl")
+    assert [r["step"] for r in two] == [1, 2, 3] and all(r["samples"] == 2 * r["step"] for r in two)
+    for a, b in zip(one, two):
+        for key in ("loss", "action_loss", "image_loss", "grad_norm"):
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), (key, a, b)
+    assert one[0]["loss"] != one[2]["loss"]  # the curve moves, so agreement after step 1 means something
+
+
+@pytest.mark.parametrize("path", LAUNCHERS, ids=[p.stem for p in LAUNCHERS])
+def test_accelerate_configs_are_valid(path):
+    from accelerate.commands.config.config_args import load_config_from_file
+    from accelerate.commands.launch import launch_command_parser
+
+    cfg = load_config_from_file(str(path))  # refuses unknown top-level keys
+    data = yaml.safe_load(path.read_text())
+    flags = {a.dest for a in launch_command_parser()._actions}
+    for section in ("fsdp_config", "deepspeed_config"):
+        unknown = set(data.get(section) or {}) - flags
+        assert not unknown, f"{path.name}: {section} keys accelerate launch does not know: {unknown}"
+    if path.stem == "fsdp_8gpu":
+        f = cfg.fsdp_config
+        assert cfg.num_processes == 8 and cfg.mixed_precision == "bf16"
+        assert f["fsdp_reshard_after_forward"] == "HYBRID_SHARD" and f["fsdp_activation_checkpointing"] is True
+        assert f["fsdp_transformer_layer_cls_to_wrap"].split(",")[0] == "VegaDecoderLayer"
+        from vega_hf.modeling_attention import VegaDecoderLayer  # the wrapped class exists under that name
+
+        assert VegaDecoderLayer.__name__ == "VegaDecoderLayer"
+    if path.stem == "deepspeed_zero3":
+        assert cfg.deepspeed_config["zero_stage"] == 3
+
+
+@pytest.mark.slow
+def test_sigkill_and_restart_equals_uninterrupted_run(data_path, tmp_path):
+    """A real kill -9 of the training process after a checkpoint, then the same command again (the in-process
+    test_kill_and_resume_equals_uninterrupted_run covers the same logic in a fraction of the time)."""
+    import signal
+    import time
+
+    from safetensors.torch import load_file
+
+    def command(out):
+        overrides = tiny_overrides(data_path, str(out), steps=12)
+        overrides = [o for o in overrides if not o.startswith(("training.checkpoint_every", "training.resume"))]
+        return [sys.executable, str(ROOT / "recipes" / "finetune.py"), "--config",
+                str(ROOT / "recipes" / "configs" / "sim_tiny.yaml"), *overrides, "training.checkpoint_every=4",
+                "training.resume=auto"]
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
+    subprocess.run(command(tmp_path / "full"), env=env, cwd=ROOT, check=True, capture_output=True, timeout=600)
+    proc = subprocess.Popen(command(tmp_path / "killed"), env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    marker = tmp_path / "killed" / "checkpoints" / "step_00000004" / "train_state.json"
+    deadline = time.time() + 300
+    while not marker.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert marker.exists()
+    subprocess.run(command(tmp_path / "killed"), env=env, cwd=ROOT, check=True, capture_output=True, timeout=600)
+    a = load_file(tmp_path / "full" / "checkpoints" / "step_00000012" / "model.safetensors")
+    b = load_file(tmp_path / "killed" / "checkpoints" / "step_00000012" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
