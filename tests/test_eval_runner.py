@@ -11,7 +11,8 @@ import pytest
 
 from vega_hf.data.instructions import DEFAULT_INSTRUCTION, classify_trajectory
 from vega_hf.eval import cli
-from vega_hf.eval.baselines import PipelinePlanner, constant_velocity_planner, expert_planner
+from vega_hf.eval.baselines import (PipelinePlanner, constant_velocity_planner, example_past_actions,
+                                     expert_planner, pipeline_past_actions)
 from vega_hf.eval.runner import EvalConfig, Method, evaluate
 from vega_hf.eval.tables import rows_to_csv, summary_to_markdown, write_results
 from vega_hf.eval.testing import accelerating_plan, constant_speed_plan, history_at_speed, object_track, straight_road
@@ -152,3 +153,28 @@ def test_cli_runs_baselines_on_a_saved_dataset(tmp_path, examples):
         cli.build_methods(SimpleNamespace(baselines="oracle", seed=0, num_trajectories=1))
     with pytest.raises(ValueError, match="dataset"):
         cli.load_examples(str(tmp_path / "missing"), "test")
+
+
+def test_pipeline_planner_gives_interleaved_models_their_past_actions(examples):
+    seen = []
+
+    class FakePipe:  # a pipeline whose model was trained with interleaved past actions
+        model = SimpleNamespace(config=SimpleNamespace(history_actions="interleave"))
+
+        def __call__(self, images, instruction, num_trajectories, generator, past_actions=None, **kw):
+            seen.append(past_actions)
+            return SimpleNamespace(trajectories=np.zeros((len(images), num_trajectories, 8, 3)))
+
+    ex = dict(examples[0])
+    poses = np.array(ex["poses"], dtype=np.float64)
+    # History (heading -0.1 rad): 4 m along world x, a step that turns to heading 0, then 1 m straight ahead.
+    poses[:4] = [[-9.0, -0.5, -0.1], [-5.0, -0.5, -0.1], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    ex["poses"] = poses.tolist()
+    PipelinePlanner(FakePipe())([ex], ["go"], 1)
+    c, s = np.cos(-0.1), np.sin(-0.1)  # deltas are in the earlier pose's frame (rotate world by -heading)
+    expected = [[c * 4.0, -s * 4.0, 0.0], [c * 4.0 + s * 0.5, -s * 4.0 + c * 0.5, 0.1], [1.0, 0.0, 0.0]]
+    assert seen[0].shape == (1, 3, 3)
+    np.testing.assert_allclose(seen[0][0], expected, atol=1e-12)
+    assert example_past_actions(ex).shape == (3, 3)
+    assert pipeline_past_actions(SimpleNamespace(model=SimpleNamespace(
+        config=SimpleNamespace(history_actions="none"))), [ex]) is None

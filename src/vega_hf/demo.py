@@ -74,10 +74,13 @@ def plan_scene(pipe, scene, requests, args):
     """One batched pipeline call for every instruction of a scene -> (plans (R, 8, 3), future images or None)."""
     import torch
 
+    from .eval.baselines import pipeline_past_actions
+
     history = list(requests[0]["history_images"])
     out = pipe(images=[history] * len(requests), instruction=[r["instruction"] for r in requests],
                num_inference_steps=args.steps, generate_future_image=not args.no_future_image,
-               future_num_inference_steps=args.image_steps, generator=torch.Generator().manual_seed(args.seed),
+               future_num_inference_steps=args.image_steps, past_actions=pipeline_past_actions(pipe, requests),
+               generator=torch.Generator().manual_seed(args.seed),
                output_type="pil")
     return np.asarray(out.trajectories)[:, 0], out.future_images
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data.schema import PLAN_SLICE
+from ..data.schema import NUM_HISTORY, PLAN_SLICE
+from ..poses import poses_to_deltas
 
 PLAN_TIMES = np.arange(1, 9) * 0.5  # s
 
@@ -22,6 +23,23 @@ def example_poses(example) -> np.ndarray:
     if poses.shape != (14, 3):
         raise ValueError(f"example['poses']: expected (14, 3), got {poses.shape}")
     return poses
+
+
+def example_past_actions(example) -> np.ndarray:
+    """(3, 3) raw past ego deltas of an example, oldest first: t = -1.5 -> -1.0 -> -0.5 -> 0.0 s, each
+    (dx, dy, dtheta) in m, m, rad in the frame of the earlier pose (what ``VegaPipeline(past_actions=)``
+    takes for a model trained with ``history_actions="interleave"``)."""
+    history = example_poses(example)[:NUM_HISTORY]
+    return poses_to_deltas(history[1:], start=history[0])
+
+
+def pipeline_past_actions(pipe, examples):
+    """``past_actions`` for ``pipe`` on ``examples``: (B, 3, 3) raw deltas when its model was trained with
+    interleaved past actions, else None (the model takes none)."""
+    config = getattr(getattr(pipe, "model", None), "config", None)
+    if getattr(config, "history_actions", "none") == "none":
+        return None
+    return np.stack([example_past_actions(ex) for ex in examples])
 
 
 def example_velocity(example) -> np.ndarray:
@@ -49,7 +67,8 @@ class PipelinePlanner:
 
     Calls ``pipe(images=[history frames per example], instruction=[texts], num_trajectories=N,
     generator=torch.Generator().manual_seed(seed + call index), **pipe_kwargs)`` and returns
-    ``(out.trajectories, out.selected_index)`` (the latter when the pipeline reports one).
+    ``(out.trajectories, out.selected_index)`` (the latter when the pipeline reports one). A model trained
+    with interleaved past actions also gets each example's past ego deltas (:func:`example_past_actions`).
     """
 
     def __init__(self, pipe, seed: int = 0, **pipe_kwargs):
@@ -67,7 +86,8 @@ class PipelinePlanner:
         self._calls += 1
         images = [list(ex["history_images"]) for ex in examples]
         out = self.pipe(images=images, instruction=list(instructions), num_trajectories=num_trajectories,
-                        generator=generator, **self.pipe_kwargs)
+                        past_actions=pipeline_past_actions(self.pipe, examples), generator=generator,
+                        **self.pipe_kwargs)
         traj = getattr(out, "trajectories", None)
         if traj is None and isinstance(out, (tuple, list)):
             traj = out[0]
