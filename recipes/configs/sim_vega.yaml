@@ -4,8 +4,14 @@
 # Departures from the paper recipe, and why:
 # - a small model from scratch (no BAGEL to start from): width 128 (act expert 64), 4 layers, a 2-layer
 #   SigLIP; images at 128 px (VAE: 128x64 -> 8x4 latent tokens; ViT: 112x56 -> 8x4 patches);
-# - lr 1e-3 with 300 warm-up steps: a randomly initialised model trained for a few thousand steps needs a
-#   far larger rate than fine-tuning a 7B (2e-5, 2500 warm-up steps, 200k steps);
+# - lr 1e-3 with 300 warm-up steps, then a cosine decay to 0: a randomly initialised model trained for a few
+#   thousand steps needs a far larger rate than fine-tuning a 7B (2e-5, 2500 warm-up steps, 200k steps), and
+#   with a constant rate its loss plateaued after ~1200 of 3000 steps (first run of this recipe);
+# - past ego actions interleaved with the history frames (history_actions: interleave, the paper's
+#   interleaved-history variant, length 4 = the inference window): at 128 px the 4 history frames do not show
+#   the ego speed well enough to plan with (a first run without them was 3 m off after 1 s, where constant
+#   velocity is 0.35 m off, and followed 49 % of the speed instructions), and every speed instruction is
+#   relative to the current speed;
 # - EMA decay 0.998 (averaging horizon ~500 steps): 0.9999 averages over ~10k steps, longer than the whole
 #   run, so the exported EMA would still be mostly the random initialisation;
 # - 8 samples per step on one process (2 packs of 4), not 1 per GPU on 8 GPUs.
@@ -30,6 +36,8 @@ model:
     vae_image_max_size: 128
     vit_image_max_size: 112
     max_instruction_tokens: 64
+    history_actions: interleave
+    interleave_length: 4
 tokenizer:
   path: outputs/vega-sim/tokenizer
 vae:
@@ -41,7 +49,7 @@ data:
   split: train
 training:
   seed: 0
-  max_steps: 3000
+  max_steps: 3500
   batch_size: 8
   gradient_accumulation_steps: 2
   log_every: 25
@@ -51,7 +59,7 @@ training:
 optim:
   lr: 1.0e-3
 schedule:
-  name: constant_with_warmup
+  name: cosine
   warmup_steps: 300
 ema:
   decay: 0.998
