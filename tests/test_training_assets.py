@@ -36,6 +36,7 @@ def test_sim_vae_trains_and_normalises_its_latents():
                              vae=vae)
     assert [h["step"] for h in history] == [3, 6]
     assert psnr(vae, frames) > before  # random frames: little to learn, but it does learn
-    z = vae_encode(vae, frames[:16].float() / 127.5 - 1)  # scale * (z - shift) with the fitted statistics
+    with torch.no_grad():
+        z = vae_encode(vae, frames[:16].float() / 127.5 - 1)  # scale * (z - shift) with the fitted statistics
     assert abs(float(z.mean())) < 1e-3 and abs(float(z.std()) - 1) < 1e-2
     assert vae.config.latent_channels == 16 and 2 ** (len(vae.config.block_out_channels) - 1) == 8

@@ -47,7 +47,7 @@ def ema_model_copy(trainer):
     acc = trainer.acc
     unwrapped = acc.unwrap_model(trainer.model)
     if not trainer.sharded:
-        copied = copy.deepcopy(unwrapped).cpu().float()
+        copied = copy.deepcopy(unwrapped).cpu()  # keeps the training dtype; the EMA is cast into it
         if trainer.ema is not None:
             trainer.ema.copy_to(copied.named_parameters())
         return copied
