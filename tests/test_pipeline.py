@@ -86,6 +86,21 @@ def test_cached_sampling_equals_full_recompute_reference(tok, interleave):
     torch.testing.assert_close(nocache.actions, ref, atol=2e-5, rtol=1e-4)
 
 
+def test_denoising_steps_reuse_one_sequence_layout(tok, monkeypatch):
+    """Routing, RoPE and the grouped mask are built once per sampling loop, not once per step (the values
+    change, the layout does not); the cached-vs-reference tests above show the reused layout is right."""
+    pipe = make_pipe(tok)
+    calls = []
+    original = pipe.model.sequence_layout
+    monkeypatch.setattr(pipe.model, "sequence_layout", lambda *a, **k: calls.append(1) or original(*a, **k))
+    counts = []
+    for steps in (3, 7):
+        calls.clear()
+        pipe(frames(1), INSTRUCTIONS[0], num_inference_steps=steps, generator=torch.Generator().manual_seed(0))
+        counts.append(len(calls))
+    assert counts == [2, 2]  # the prefill, then the action chunk of every step
+
+
 def reference_future(pipe, scene, text, plan, noise, steps, shift, scales):
     """From-scratch future image: contexts cond / no-text / no-image with the clean plan, and no-action (the
     plan dropped, its RoPE id kept), every token recomputed at every step."""
@@ -261,9 +276,9 @@ def test_each_frame_and_prefix_computed_once(tok, monkeypatch):
         calls["cache"] += 1
         return build(prefix)
 
-    def count_chunk(c, cache, return_cache=False):
+    def count_chunk(c, cache, return_cache=False, **kw):
         calls["chunk"].append(c.length)
-        return chunk(c, cache, return_cache=return_cache)
+        return chunk(c, cache, return_cache=return_cache, **kw)
 
     monkeypatch.setattr(pipe.model, "build_cache", count_cache)
     monkeypatch.setattr(pipe.model, "forward_chunk", count_chunk)

@@ -83,6 +83,24 @@ class VegaChunkOutput(ModelOutput):
 
 
 @dataclass
+class SequenceLayout:
+    """What :meth:`VegaModel.forward_packed` derives from a packed sequence's layout alone (which expert owns
+    each token, RoPE ids, mask), not from its values. Denoising steps change only values (x_t, t), so a loop
+    computes this once (:meth:`VegaModel.sequence_layout`) and passes it to every step.
+    ``key`` holds the layout tensors it was built from; :meth:`matches` checks a sequence by identity."""
+
+    routing: ExpertRouting
+    position_embeddings: tuple[torch.Tensor, torch.Tensor]
+    mask: object  # the backend's mask (see VegaModel._attention_mask)
+    prefix_length: int
+    key: tuple[torch.Tensor, ...]
+
+    def matches(self, packed: PackedSequence, prefix_length: int) -> bool:
+        return prefix_length == self.prefix_length and all(
+            a is b for a, b in zip(self.key, (packed.expert_ids, packed.position_ids, packed.attention_mask)))
+
+
+@dataclass
 class VegaOutput(ModelOutput):
     """Training output: ``loss`` = action_loss_weight * action_loss + image_loss_weight * image_loss (terms
     without loss tokens are None and left out); predictions / targets per noisy token."""
@@ -208,9 +226,21 @@ class VegaModel(VegaPreTrainedModel):
         return mask[None, None]
 
     # ---------------------------------------------------------------------------------------- the network
+    def sequence_layout(self, packed: PackedSequence, prefix_length: int = 0) -> SequenceLayout:
+        """The value-independent part of a forward over ``packed`` (on the model's device) against a prefix of
+        ``prefix_length`` cached tokens: expert routing, RoPE (cos, sin) and the backend's mask."""
+        routing = ExpertRouting.from_expert_ids(packed.expert_ids, self.config.expert_names)
+        position_embeddings = self.rotary_emb(self.embed_tokens.weight, packed.position_ids[None])
+        mask = self._attention_mask(packed.attention_mask, prefix_length)
+        key = (packed.expert_ids, packed.position_ids, packed.attention_mask)
+        return SequenceLayout(routing, position_embeddings, mask, prefix_length, key)
+
     def forward_packed(self, packed: PackedSequence, cache: VegaKVCache | None = None,
-                       return_cache: bool = False) -> VegaModelOutput:
+                       return_cache: bool = False, layout: SequenceLayout | None = None) -> VegaModelOutput:
         """Run the decoder over ``packed`` (optionally against a fixed prefix ``cache``).
+
+        ``layout``: a :class:`SequenceLayout` from an earlier call on a sequence with the same layout tensors
+        (e.g. the previous denoising step's chunk); recomputed when it does not match ``packed``.
 
         Returns per-expert final-normed hidden states; with ``return_cache`` also the cache of ``packed``
         (uncached input) or ``cache`` extended by ``packed``. ``cache`` itself is never modified.
@@ -222,11 +252,11 @@ class VegaModel(VegaPreTrainedModel):
             raise ValueError("packed has prefix columns; pass the matching cache")
         if packed.expert_ids.device != self.device:
             packed = packed.to(self.device)
-        routing = ExpertRouting.from_expert_ids(packed.expert_ids, self.config.expert_names)
+        prefix_length = 0 if cache is None else cache.length
+        if layout is None or not layout.matches(packed, prefix_length):
+            layout = self.sequence_layout(packed, prefix_length)
+        routing, position_embeddings, mask = layout.routing, layout.position_embeddings, layout.mask
         hidden = self.embed(packed, routing)
-        ref = self.embed_tokens.weight
-        position_embeddings = self.rotary_emb(ref, packed.position_ids[None])
-        mask = self._attention_mask(packed.attention_mask, 0 if cache is None else cache.length)
         new_kv = []
         for i, layer in enumerate(self.layers):
             out = layer(*hidden, routing=routing, position_embeddings=position_embeddings, attention_mask=mask,
@@ -273,14 +303,15 @@ class VegaModel(VegaPreTrainedModel):
         """Run an uncached prefix (e.g. several CFG contexts packed together) and keep its keys / values."""
         return self.forward_packed(prefix, return_cache=True).cache
 
-    def forward_chunk(self, chunk: PackedSequence, cache: VegaKVCache, return_cache: bool = False) -> VegaChunkOutput:
+    def forward_chunk(self, chunk: PackedSequence, cache: VegaKVCache, return_cache: bool = False,
+                      layout: SequenceLayout | None = None) -> VegaChunkOutput:
         """Run ``chunk`` (packed with ``prefix=cache.state``) against ``cache``; velocities of its noisy tokens.
 
         ``cache`` is not modified, so every denoising step reuses it; ``return_cache=True`` adds the cache
         extended by this chunk (e.g. after a clean planned-action block, for image generation).
         """
         chunk = chunk.to(self.device) if chunk.expert_ids.device != self.device else chunk
-        out = self.forward_packed(chunk, cache=cache, return_cache=return_cache)
+        out = self.forward_packed(chunk, cache=cache, return_cache=return_cache, layout=layout)
         act, img = self.predictions(out, chunk)
         act = chunk.noisy_action_blocks(act) if act.numel() else None
         return VegaChunkOutput(action_velocity=act, image_velocity=img if img.numel() else None,

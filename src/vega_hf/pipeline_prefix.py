@@ -116,13 +116,16 @@ class CachedEvaluator:
 
     def __init__(self, model, cache: VegaKVCache):
         self.model, self.cache = model, cache
+        self.layout = None  # of the last chunk: every denoising step has the same layout, only new values
 
     @property
     def state(self) -> PrefixState:
         return self.cache.state
 
     def velocities(self, chunk: PackedSequence) -> Velocities:
-        out = self.model.forward_chunk(chunk, self.cache)
+        if self.layout is None or not self.layout.matches(chunk, self.cache.length):
+            self.layout = self.model.sequence_layout(chunk, self.cache.length)
+        out = self.model.forward_chunk(chunk, self.cache, layout=self.layout)
         return Velocities(out.action_velocity, out.image_velocity)
 
     def extend(self, chunk: PackedSequence) -> "CachedEvaluator":
