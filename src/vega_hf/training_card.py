@@ -41,8 +41,9 @@ tags: [driving, planning, instruction-following, world-model, vega]
 ## Limits
 - Trained and evaluated on InstructScene-Sim only when the data above says so: a procedural world, not real
   camera data; NAVSIM numbers need a model trained on NAVSIM.
-- Instruction-following accuracy compares the rule-based labels of the 4 s plan with the labels of the
-  instruction's 5 s expert future; the expert's own plan does not reach 100 % on that measure (see its row).
+- Instruction-following accuracy compares the rule-based labels (speed, turn, lane change) of the 4 s plan
+  with those of the ground-truth future over the same 4 s; examples whose instruction is the default one
+  count too (the plan must then match what the expert did).
 - Best-of-N rows, where present, select with the PDM scorer, which reads the ground-truth scene (an oracle).
 """
 

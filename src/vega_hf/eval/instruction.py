@@ -1,11 +1,10 @@
 """Instruction following and open-loop metrics.
 
 Instruction following: the plan is labelled with the shared rule-based annotator
-(:func:`vega_hf.data.instructions.classify_trajectory`) and the labels are compared with the instruction's
-(speed, turn, lane change). The annotator reads a 2 Hz trajectory with the 4 history poses first; a plan
-covers 4 s (8 poses), so its labels are measured over 4 s while the dataset's labels were measured over the
-5 s future. The expert's own 4 s plan, labelled the same way, shows how much that costs (the expert row of
-the results table is that ceiling).
+(:func:`vega_hf.data.instructions.classify_trajectory`) and the labels (speed, turn, lane change) are compared
+with a target. The annotator reads a 2 Hz trajectory with the 4 history poses first; a plan covers 4 s
+(8 poses), so the runner (:mod:`vega_hf.eval.runner`) labels the ground-truth future over the same 4 s as the
+target (the instruction describes that future; the dataset's labels, read off 5 s, stay in the row).
 
 Diversity: how much plans made for different instructions on the same scene differ (mean pairwise ADE)
 and how many distinct label sets they reach.
