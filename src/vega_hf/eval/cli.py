@@ -113,6 +113,8 @@ def main(args) -> int:
     if args.num_trajectories < 1:
         raise ValueError(f"--num-trajectories: expected >= 1, got {args.num_trajectories}")
     pipe = _load_pipeline(args.pipeline, args.device, args.dtype) if args.pipeline else None
+    if pipe is not None and args.no_progress:
+        pipe.set_progress_bar_config(disable=True)  # the per-call denoising bars too
     methods = build_methods(args, pipe)
     if not methods:
         raise ValueError("nothing to evaluate: give --pipeline or at least one of --baselines")
