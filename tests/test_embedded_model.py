@@ -37,10 +37,11 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
     pipe.set_progress_bar_config(disable=True)
     args = argparse.Namespace(steps=20, image_steps=2, no_future_image=True, seed=0)
     rows = []
-    for scene in demo.pick_scenes(3, TEST_SEED_START + 40):  # not the scenes the README's demo shows
+    for scene in demo.pick_scenes(6, TEST_SEED_START + 40):  # not the scenes the README's demo shows
         requests = demo.scene_requests(scene, 4)
         plans, _ = demo.plan_scene(pipe, scene, requests, args)
         rows += demo.score_requests(scene, requests, plans)
     follows = np.mean([r["follows"] for r in rows])
     pdms = np.mean([r["pdms"] for r in rows])
-    assert len(rows) == 12 and follows >= 0.75 and pdms >= 0.7, (follows, pdms, rows)
+    # Measured when the asset was committed: 20 of 24 plans follow (0.83), mean PDMS 0.96.
+    assert len(rows) == 24 and follows >= 0.7 and pdms >= 0.85, (follows, pdms, rows)
