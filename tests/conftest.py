@@ -19,3 +19,13 @@ torch.set_num_threads(1)
 def _seed():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory):
+    """A saved synthetic dataset of 8 example rows (real schema) for the training and recipe tests."""
+    from vega_hf.training_testing import synthetic_rows
+
+    path = tmp_path_factory.mktemp("synthetic") / "rows"
+    synthetic_rows(8).save_to_disk(str(path))
+    return str(path)

@@ -8,7 +8,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from vega_hf import demo
 
@@ -32,7 +31,6 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
     from vega_hf.pipeline_vega import VegaPipeline
     from vega_hf.sim.dataset import TEST_SEED_START
 
-    torch.set_num_threads(1)
     pipe = VegaPipeline.from_pretrained(str(ASSET))
     pipe.set_progress_bar_config(disable=True)
     args = argparse.Namespace(steps=20, image_steps=2, no_future_image=True, seed=0)

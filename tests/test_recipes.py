@@ -15,26 +15,11 @@ import yaml
 
 from vega_hf.training_config import load_train_config, read_yaml
 from vega_hf.training_loop import Trainer
-from vega_hf.training_testing import synthetic_rows, tiny_overrides
+from vega_hf.training_testing import tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
 LAUNCHERS = sorted((ROOT / "recipes" / "accelerate").glob("*.yaml"))
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def data_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("synthetic") / "rows"
-    synthetic_rows(8).save_to_disk(str(path))
-    return str(path)
 
 
 def _log(path) -> list[dict]:

@@ -19,22 +19,6 @@ from vega_hf.training_testing import synthetic_rows, synthetic_trajectory, tiny_
 from helpers import tiny_model, tiny_tokenizer, training_batch
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # The tiny model's ops are microseconds long: one thread avoids oversubscription on a shared 2-core CPU.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def data_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("synthetic") / "rows"
-    synthetic_rows(8).save_to_disk(str(path))
-    return str(path)
-
-
 def tiny_cfg(data_path, out, steps=2, extra=()):
     return load_train_config(None, tiny_overrides(data_path, str(out), steps=steps) + list(extra))
 
