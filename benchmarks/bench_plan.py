@@ -44,16 +44,22 @@ INSTRUCTION = "Turn left at the next intersection."
 VAES = {"tiny": ((8, 16, 16, 16), 1), "quarter": ((32, 64, 128, 128), 1), "flux": ((128, 256, 512, 512), 2)}
 
 
-def build_pipeline(vae_kind: str, device: str) -> VegaPipeline:
+def make_vae(vae_kind: str, norm_num_groups: int = 8) -> AutoencoderKL:
+    """A FLUX-layout ``AutoencoderKL`` of one of the :data:`VAES` geometries (random weights)."""
+    widths, layers = VAES[vae_kind]
+    return AutoencoderKL(in_channels=3, out_channels=3, latent_channels=16, block_out_channels=widths,
+                         down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
+                         layers_per_block=layers, norm_num_groups=norm_num_groups, use_quant_conv=False,
+                         use_post_quant_conv=False, scaling_factor=0.3611, shift_factor=0.1159, sample_size=256).eval()
+
+
+def build_pipeline(vae_kind: str, device: str, config: VegaConfig | None = None) -> VegaPipeline:
+    """``config`` (default ``VegaConfig.small()``) with random weights, sdpa attention, a ``vae_kind`` VAE."""
     torch.manual_seed(0)
-    config = VegaConfig.small()
+    config = config or VegaConfig.small()
     config._attn_implementation = "sdpa"
     model = VegaModel(config).eval()
-    widths, layers = VAES[vae_kind]
-    vae = AutoencoderKL(in_channels=3, out_channels=3, latent_channels=16, block_out_channels=widths,
-                        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-                        layers_per_block=layers, norm_num_groups=8, use_quant_conv=False, use_post_quant_conv=False,
-                        scaling_factor=0.3611, shift_factor=0.1159, sample_size=256).eval()
+    vae = make_vae(vae_kind)
     pipe = VegaPipeline(model, vae, FlowMatchEulerDiscreteScheduler(shift=3.0), offline_tokenizer(config.vocab_size))
     pipe.set_progress_bar_config(disable=True)
     return pipe.to(device)

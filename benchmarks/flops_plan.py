@@ -28,9 +28,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_plan import INSTRUCTION, VAES  # noqa: E402
+from bench_plan import INSTRUCTION, build_pipeline, make_vae  # noqa: E402
 
-from vega_hf import VegaConfig, VegaModel  # noqa: E402
+from vega_hf import VegaConfig  # noqa: E402
 
 
 def _sdpa_cpu_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
@@ -40,25 +40,6 @@ def _sdpa_cpu_flops(query_shape, key_shape, value_shape, *args, out_shape=None, 
 
 
 MAPPING = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_cpu_flops}
-
-
-def make_pipeline(config: VegaConfig, vae_kind: str):
-    from diffusers import AutoencoderKL, FlowMatchEulerDiscreteScheduler
-
-    from vega_hf.pipeline_vega import VegaPipeline
-    from vega_hf.tokenization import offline_tokenizer
-
-    torch.manual_seed(0)
-    config._attn_implementation = "sdpa"
-    widths, layers = VAES[vae_kind]
-    vae = AutoencoderKL(in_channels=3, out_channels=3, latent_channels=16, block_out_channels=widths,
-                        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-                        layers_per_block=layers, norm_num_groups=8, use_quant_conv=False, use_post_quant_conv=False,
-                        scaling_factor=0.3611, shift_factor=0.1159, sample_size=256).eval()
-    pipe = VegaPipeline(VegaModel(config).eval(), vae, FlowMatchEulerDiscreteScheduler(shift=3.0),
-                        offline_tokenizer(1024))
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
 
 
 def count(pipe, frames, num_trajectories: int) -> int:
@@ -79,9 +60,9 @@ def extended_small(frames, layers: int, vit_layers: int) -> dict[int, float]:
     builds (checks that decoder and ViT layers add a fixed amount of work each)."""
     base, per_layer = {}, {}
     for n in (1, 6):
-        base[n] = count(make_pipeline(small_config(1, 1), "tiny"), frames, n)
-        per_layer[n] = count(make_pipeline(small_config(2, 1), "tiny"), frames, n) - base[n]
-    per_vit_layer = count(make_pipeline(small_config(1, 2), "tiny"), frames, 1) - base[1]
+        base[n] = count(build_pipeline("tiny", "cpu", small_config(1, 1)), frames, n)
+        per_layer[n] = count(build_pipeline("tiny", "cpu", small_config(2, 1)), frames, n) - base[n]
+    per_vit_layer = count(build_pipeline("tiny", "cpu", small_config(1, 2)), frames, 1) - base[1]
     return {n: base[n] + (layers - 1) * per_layer[n] + (vit_layers - 1) * per_vit_layer for n in (1, 6)}
 
 
@@ -116,13 +97,8 @@ def _vit_weights(v) -> int:
 
 def flux_vae_flops(frames: int = 4) -> float:
     """FLOPs of the FLUX.1 VAE encoder on ``frames`` 256x144 frames, counted on the meta device."""
-    from diffusers import AutoencoderKL
-
-    widths, layers = VAES["flux"]
     with torch.device("meta"):
-        vae = AutoencoderKL(in_channels=3, out_channels=3, latent_channels=16, block_out_channels=widths,
-                            down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-                            layers_per_block=layers, use_quant_conv=False, use_post_quant_conv=False)
+        vae = make_vae("flux", norm_num_groups=32)
         with FlopCounterMode(display=False) as counter:
             vae.encode(torch.empty(frames, 3, 144, 256))
     return counter.get_total_flops()
@@ -133,7 +109,7 @@ def estimate_7b(frames) -> dict[int, float]:
     family's prefix part and per-trajectory part scaled by its weight (linear) or heads x head_dim (attention)
     ratio and its layer ratio; the VAE is the FLUX encoder counted on the meta device."""
     small, big = small_config(), VegaConfig.vega_7b()
-    pipe = make_pipeline(small_config(), "tiny")
+    pipe = build_pipeline("tiny", "cpu", small_config())
     f1, f6 = families(pipe, frames, 1), families(pipe, frames, 6)
     layers = big.num_hidden_layers / small.num_hidden_layers
     vit_layers = big.vision_config.num_hidden_layers / small.vision_config.num_hidden_layers
@@ -160,7 +136,7 @@ def main(argv=None) -> int:
     frames = [rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8) for _ in range(4)]
     print(f"{'geometry':<34} {'plan GFLOP':>11} {'best-of-6 GFLOP':>16} {'best-of-6 / plan':>17}")
     if args.geometry in ("small", "both"):
-        direct = {n: count(make_pipeline(small_config(), "tiny"), frames, n) for n in (1, 6)}
+        direct = {n: count(build_pipeline("tiny", "cpu", small_config()), frames, n) for n in (1, 6)}
         ext = extended_small(frames, 4, 2)
         for label, f in (("small (4 layers), counted", direct), ("small, check: extended from 1-2", ext)):
             print(f"{label:<34} {f[1] / 1e9:>11.2f} {f[6] / 1e9:>16.2f} {f[6] / f[1]:>17.3f}")
