@@ -12,7 +12,7 @@ from vega_hf import poses as P
 from vega_hf.configuration_vega import VegaConfig
 from vega_hf.training import EMA, apply_lora, count_parameters, list_checkpoints, lora_target_regex
 from vega_hf.training_config import LoraSection, apply_overrides, load_train_config
-from vega_hf.training_data import example_targets, frame_window
+from vega_hf.training_data import EpochSampler, example_targets, frame_window
 from vega_hf.training_loop import Trainer
 from vega_hf.training_testing import synthetic_rows, synthetic_trajectory, tiny_overrides
 
@@ -205,6 +205,33 @@ def test_kill_and_resume_equals_uninterrupted_run(data_path, tmp_path):
     other = Trainer(tiny_cfg(data_path, tmp_path / "other", 1))
     other.run()
     assert not all(torch.equal(a[k], _weights(other)[k]) for k in a)
+
+
+def test_oversampling_repeats_rows_of_a_speed_label_every_epoch(data_path, tmp_path):
+    import datasets
+
+    rows = datasets.load_from_disk(data_path)
+    speeds = [r["speed"] for r in rows["labels"]]
+    label = max(set(speeds), key=speeds.count)
+    trainer = Trainer(tiny_cfg(data_path, tmp_path / "run", steps=1, extra=[f"data.oversample={{{label}: 3}}"]))
+    sampler = trainer.sampler
+    want = [3 if s == label else 1 for s in speeds]
+    for epoch in (0, 1):
+        sampler.set_epoch(epoch)
+        order = list(sampler)
+        assert len(order) == len(sampler) == sum(want)
+        assert [order.count(i) for i in range(len(rows))] == want
+    sampler.set_epoch(0)
+    first = list(sampler)
+    sampler.set_epoch(1)
+    assert first != list(sampler)  # a fresh permutation per epoch
+    assert len(list(EpochSampler(len(rows), 0))) == len(rows)  # no oversampling: each row once
+    with pytest.raises(ValueError, match="repeats"):
+        EpochSampler(3, 0, [1, 0, 1])
+    with pytest.raises(ValueError, match="data.oversample: keys"):
+        load_train_config(None, ["data.oversample={parked: 2}"])
+    with pytest.raises(ValueError, match="data.oversample.stop"):
+        load_train_config(None, ["data.oversample={stop: 1.5}"])
 
 
 # ------------------------------------------------------------------------------------------------- export

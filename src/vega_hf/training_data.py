@@ -139,20 +139,40 @@ def collate_items(items: list[dict]) -> list[dict]:
 
 class EpochSampler(torch.utils.data.Sampler):
     """A fresh seeded permutation per epoch (``set_epoch``); identical on every process, so accelerate's
-    batch sharding gives each process a disjoint part of the same global batch."""
+    batch sharding gives each process a disjoint part of the same global batch.
 
-    def __init__(self, num_items: int, seed: int = 0):
+    ``repeats`` (one int >= 1 per item, optional): item i appears ``repeats[i]`` times in every epoch's
+    permutation (oversampling); the epoch then has ``sum(repeats)`` entries.
+    """
+
+    def __init__(self, num_items: int, seed: int = 0, repeats=None):
         self.num_items, self.seed, self.epoch = int(num_items), int(seed), 0
+        if repeats is None:
+            self.pool = None
+        else:
+            counts = torch.as_tensor(list(repeats), dtype=torch.long)
+            if counts.shape != (self.num_items,) or bool((counts < 1).any()):
+                raise ValueError(f"repeats must hold {self.num_items} integers >= 1, got shape "
+                                 f"{tuple(counts.shape)} with minimum {int(counts.min()) if counts.numel() else None}")
+            self.pool = torch.repeat_interleave(torch.arange(self.num_items), counts)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
-        return self.num_items
+        return self.num_items if self.pool is None else len(self.pool)
 
     def __iter__(self):
         g = torch.Generator().manual_seed(derive_seed(self.seed, self.epoch, 0, stream=7))
-        return iter(torch.randperm(self.num_items, generator=g).tolist())
+        order = torch.randperm(len(self), generator=g)
+        return iter((order if self.pool is None else self.pool[order]).tolist())
+
+
+def oversample_repeats(rows, factors: dict) -> list[int] | None:
+    """Per-row repeat counts from ``{speed label: factor}`` and the rows' stored ``labels`` (None if empty)."""
+    if not factors:
+        return None
+    return [int(factors.get((labels or {}).get("speed"), 1)) for labels in rows["labels"]]
 
 
 def derive_seed(seed: int, step: int, index: int, stream: int = 0) -> int:

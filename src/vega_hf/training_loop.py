@@ -26,7 +26,7 @@ from .training import (EMA, TrainState, apply_lora, build_model, build_optimizer
                        build_vae, checkpoint_dir, count_parameters, list_checkpoints, resolve_resume)
 from .training_config import TrainConfig
 from .training_data import (EpochSampler, VegaTrainingItems, build_packed, collate_items, frame_window, load_rows,
-                            precompute_latents, sample_generator)
+                            oversample_repeats, precompute_latents, sample_generator)
 
 logger = logging.getLogger(__name__)
 LOSS_TERMS = ("loss", "action_loss", "image_loss")
@@ -77,7 +77,8 @@ class Trainer:
                 rows = precompute_latents(rows, self.config, self.vae, self.window)
         self.num_examples = len(rows)
         items = VegaTrainingItems(rows, self.config, self.window)
-        self.sampler = EpochSampler(len(items), cfg.training.seed)
+        repeats = oversample_repeats(rows, cfg.data.oversample)
+        self.sampler = EpochSampler(len(items), cfg.training.seed, repeats)
         loader = torch.utils.data.DataLoader(items, batch_size=cfg.training.batch_size, sampler=self.sampler,
                                              collate_fn=collate_items, drop_last=True)
         optimizer = build_optimizer(model.parameters(), cfg.optim)
