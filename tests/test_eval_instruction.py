@@ -1,9 +1,12 @@
 """Instruction-following, diversity and open-loop metrics."""
 
+import math
+
 import numpy as np
 import pytest
 
 from vega_hf.eval.instruction import (
+    instructed_axes,
     instruction_accuracy,
     label_matches,
     open_loop_errors,
@@ -40,10 +43,32 @@ def test_accuracy_per_axis_overall_and_per_intent():
     assert label_matches(a, b) == {"speed": 0.0, "turn": 1.0, "lane_change": 1.0, "all": 0.0}
     acc = instruction_accuracy([a, a, c, a], [a, b, c, c], ["keep_lane", "accelerate", "turn_left", "turn_left"])
     assert acc["all"] == 0.5 and acc["speed"] == 0.75 and acc["turn"] == 0.75 and acc["lane_change"] == 1.0
-    assert acc["per_intent"]["turn_left"] == {"all": 0.5, "n": 2}
-    assert acc["per_intent"]["accelerate"] == {"all": 0.0, "n": 1}
+    assert acc["followed"] == acc["all"] and acc["n_followed"] == 4  # no axes given: every axis counts
+    assert acc["per_intent"]["turn_left"] == {"followed": 0.5, "all": 0.5, "n": 2}
+    assert acc["per_intent"]["accelerate"] == {"followed": 0.0, "all": 0.0, "n": 1}
     with pytest.raises(ValueError, match="equal lengths"):
         instruction_accuracy([a], [])
+    with pytest.raises(ValueError, match="instructed"):
+        instruction_accuracy([a], [a], instructed=[])
+
+
+def test_instruction_following_counts_only_the_axes_asked_for():
+    assert instructed_axes("rule_based") == ("speed", "turn", "lane_change")
+    assert instructed_axes("vlm") == ("speed", "turn", "lane_change")
+    assert instructed_axes("default") == ()
+    assert instructed_axes("sim", "keep_lane") == ("lane_change",)  # "Keep driving in your lane." has no speed
+    assert instructed_axes("sim", "stop") == ("speed", "lane_change")
+    assert instructed_axes("sim", "turn_left") == ("turn",)
+    assert instructed_axes("sim", "overtake") == ("speed", "lane_change")
+    a = {"speed": "keep_speed", "turn": "straight", "lane_change": "none"}
+    b = {"speed": "accelerate", "turn": "straight", "lane_change": "none"}
+    c = {"speed": "accelerate", "turn": "left", "lane_change": "none"}
+    # Example 1 missed the speed it was not asked about; 2 missed the turn it was asked for; 3 asked nothing.
+    acc = instruction_accuracy([a, b, a], [b, c, b], ["keep_lane", "turn_left", ""],
+                               [instructed_axes("sim", "keep_lane"), instructed_axes("sim", "turn_left"), ()])
+    assert acc["followed"] == 0.5 and acc["n_followed"] == 2
+    assert acc["all"] == 0.0  # every axis of every example: none agrees fully
+    assert acc["per_intent"]["keep_lane"]["followed"] == 1.0 and math.isnan(acc["per_intent"]["(none)"]["followed"])
 
 
 def test_open_loop_errors_hand_computed():

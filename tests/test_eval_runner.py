@@ -54,12 +54,16 @@ def test_expert_and_constant_velocity_rows(examples):
     assert len(res.rows) == 6
     expert = res.summary["expert"]
     assert expert["pdm"]["pdms"] == 1.0 and expert["open_loop"]["ade"] == 0.0
-    assert expert["instruction"]["all"] == 1.0
+    assert expert["instruction"]["all"] == 1.0 and expert["instruction"]["followed"] == 1.0
     cv = res.summary["constant_velocity"]
     cv_rows = [r for r in res.rows if r["method"] == "constant_velocity"]
     assert [r["nc"] for r in cv_rows] == [1.0, 1.0, 0.0]  # drives into the parked car of scene 3
     assert cv["pdm"]["pdms"] < expert["pdm"]["pdms"]
     assert cv["instruction"]["speed"] == pytest.approx(1 / 3)  # never stops
+    # Sim phrases: keep_lane asks only for the lane (kept), stop for the speed too (missed twice).
+    assert [r["instructed_axes"] for r in cv_rows] == ["lane_change", "speed+lane_change", "speed+lane_change"]
+    assert [r["match_instructed"] for r in cv_rows] == [1.0, 0.0, 0.0]
+    assert cv["instruction"]["followed"] == pytest.approx(1 / 3) and cv["instruction"]["n_followed"] == 3
     assert cv["diversity"]["scenes"] == 1 and cv["diversity"]["pairwise_ade"] == 0.0  # ignores instructions
     assert expert["diversity"]["pairwise_ade"] > 1.0
 
@@ -92,6 +96,19 @@ def test_examples_without_geometry_are_not_scored(examples):
     assert res.rows[0]["match_all"] == 1.0
 
 
+def test_default_instruction_examples_are_not_counted_as_instruction_following(examples):
+    default = dict(examples[0], instruction=DEFAULT_INSTRUCTION, instruction_source="default")
+    told = dict(examples[1], instruction_source="rule_based")  # a sentence: all three axes
+    methods = [Method("cv", constant_velocity_planner), Method("cv_default", constant_velocity_planner, "default")]
+    res = evaluate([default, told], methods, EvalConfig(progress=False))
+    rows = [r for r in res.rows if r["method"] == "cv_default"]
+    assert [r["instructed_axes"] for r in rows] == ["", "speed+turn+lane_change"]  # the example's, not the method's
+    assert math.isnan(rows[0]["match_instructed"]) and rows[0]["match_all"] == 1.0
+    for name in ("cv", "cv_default"):
+        ins = res.summary[name]["instruction"]
+        assert ins["n_followed"] == 1 and ins["followed"] == 0.0 and ins["all"] == 0.5
+
+
 def test_bad_planner_output_and_config_raise(examples):
     with pytest.raises(ValueError, match="planner 'bad'"):
         evaluate(examples, [Method("bad", lambda b, t, n: np.zeros((len(b), 8, 3)))], EvalConfig(progress=False))
@@ -115,6 +132,7 @@ def test_tables_round_trip(tmp_path, examples):
     assert summary["methods"]["expert"]["pdm"]["ec"] is None and summary["meta"]["dataset"] == "hand"
     md = paths["markdown"].read_text()
     assert "| expert | first | 3 | 100.0 |" in md and "| cv |" in md
+    assert "| expert | 100.0 (3) | 100.0 |" in md  # instruction followed (n), then all axes
     assert not list((tmp_path / "out").glob(".*.tmp"))  # no temporary file left behind
     assert rows_to_csv([{"a": 1.0}, {"a": 2.0, "b": "x"}]).splitlines() == ["a,b", "1.0,", "2.0,x"]
 

@@ -41,9 +41,11 @@ tags: [driving, planning, instruction-following, world-model, vega]
 ## Limits
 - Trained and evaluated on InstructScene-Sim only when the data above says so: a procedural world, not real
   camera data; NAVSIM numbers need a model trained on NAVSIM.
-- Instruction-following accuracy compares the rule-based labels (speed, turn, lane change) of the 4 s plan
-  with those of the ground-truth future over the same 4 s; examples whose instruction is the default one
-  count too (the plan must then match what the expert did).
+- Instruction following ("instr. followed") compares the rule-based labels (speed, turn, lane change) of the
+  4 s plan with those of the ground-truth future over the same 4 s, on the axes the instruction asks for
+  (all three for a rule-based sentence, the intent's axes for a sim phrase); default-instruction examples
+  ask for nothing and are not counted. "All axes" also scores what no instruction asked (e.g. how fast
+  the default driver goes), over every example.
 - Best-of-N rows, where present, select with the PDM scorer, which reads the ground-truth scene (an oracle).
 """
 

@@ -6,6 +6,17 @@ with a target. The annotator reads a 2 Hz trajectory with the 4 history poses fi
 (8 poses), so the runner (:mod:`vega_hf.eval.runner`) labels the ground-truth future over the same 4 s as the
 target (the instruction describes that future; the dataset's labels, read off 5 s, stay in the row).
 
+Two accuracies come out of the same labels:
+
+- ``followed`` (instruction following): agreement on the axes the instruction asks for
+  (:func:`instructed_axes`), over the examples whose instruction asks for something. A rule-based sentence
+  states all three ("Turn left and slow down."); a sim phrase states what its intent determines ("Keep
+  driving in your lane." says nothing of speed); the default instruction asks for nothing, so those
+  examples are not counted. The method's own instruction does not matter: a planner given the default
+  instruction is still judged on what the example's instruction asked.
+- ``all``: agreement on every axis for every example (how often the plan ends up where the expert did,
+  including choices no instruction made, such as how fast the default driver goes).
+
 Diversity: how much plans made for different instructions on the same scene differ (mean pairwise ADE)
 and how many distinct label sets they reach.
 
@@ -23,6 +34,26 @@ import numpy as np
 from ..data.instructions import classify_trajectory
 
 AXES = ("speed", "turn", "lane_change")
+
+
+def instructed_axes(instruction_source: str, intent: str = "") -> tuple[str, ...]:
+    """The axes an example's instruction asks for (see the module docstring).
+
+    Args:
+        instruction_source: one of ``vega_hf.data.schema.INSTRUCTION_SOURCES``.
+        intent: the sim intent of a "sim" example (its axes come from ``sim.config.INTENT_LABELS``).
+    Returns:
+        A subset of :data:`AXES` in that order: all of them for "rule_based", "vlm" and unknown sources
+        (free text cannot be parsed, so nothing is excused), none for "default".
+    """
+    if instruction_source == "default":
+        return ()
+    if instruction_source == "sim":
+        from ..sim.config import INTENT_LABELS
+
+        if intent in INTENT_LABELS:
+            return tuple(a for a in AXES if a in INTENT_LABELS[intent])
+    return AXES
 L2_TIMES = {"l2_1s": 1, "l2_2s": 3, "l2_3s": 5, "l2_4s": 7}
 
 
@@ -50,25 +81,44 @@ def label_matches(pred: dict, target: dict) -> dict[str, float]:
     return out
 
 
-def instruction_accuracy(preds, targets, intents=None) -> dict:
-    """Accuracy of predicted labels against instruction labels, per axis, overall and per intent.
+def followed(pred: dict, target: dict, axes) -> float:
+    """1.0 when ``pred`` agrees with ``target`` on every axis in ``axes``; NaN when ``axes`` is empty."""
+    return float(all(pred[a] == target[a] for a in axes)) if len(axes) else float("nan")
+
+
+def _mean(values) -> float:
+    vals = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
+    return float(vals.mean()) if vals.size else float("nan")
+
+
+def instruction_accuracy(preds, targets, intents=None, instructed=None) -> dict:
+    """Accuracy of predicted labels against target labels, per axis, overall and per intent.
 
     Args:
         preds, targets: sequences of {speed, turn, lane_change} dicts.
         intents: optional sequence of intent names (sim) to group by.
+        instructed: optional sequence of axis tuples (:func:`instructed_axes`) per example; default: all axes.
     Returns:
-        {"speed", "turn", "lane_change", "all": float, "per_intent": {intent: {"all": float, "n": int}}}
+        {"followed": accuracy on the instructed axes over the n_followed examples that have any,
+        "n_followed": int, "speed", "turn", "lane_change", "all": float (every axis, every example),
+        "per_intent": {intent: {"followed", "all": float, "n": int}}}
     """
     if len(preds) != len(targets):
         raise ValueError(f"preds and targets: expected equal lengths, got {len(preds)} and {len(targets)}")
+    instructed = [AXES] * len(preds) if instructed is None else list(instructed)
+    if len(instructed) != len(preds):
+        raise ValueError(f"instructed: expected {len(preds)} axis tuples, got {len(instructed)}")
     if not preds:
-        return {axis: float("nan") for axis in AXES + ("all",)} | {"per_intent": {}}
-    matches = [label_matches(p, t) for p, t in zip(preds, targets)]
-    out = {k: float(np.mean([m[k] for m in matches])) for k in AXES + ("all",)}
+        return {axis: float("nan") for axis in ("followed",) + AXES + ("all",)} | {"n_followed": 0, "per_intent": {}}
+    matches = [label_matches(p, t) | {"followed": followed(p, t, ax)} for p, t, ax in zip(preds, targets, instructed)]
+    out = {"followed": _mean(m["followed"] for m in matches),
+           "n_followed": int(sum(np.isfinite(m["followed"]) for m in matches))}
+    out |= {k: float(np.mean([m[k] for m in matches])) for k in AXES + ("all",)}
     groups = defaultdict(list)
     for m, intent in zip(matches, intents if intents is not None else [""] * len(matches)):
-        groups[intent or "(none)"].append(m["all"])
-    out["per_intent"] = {k: {"all": float(np.mean(v)), "n": len(v)} for k, v in sorted(groups.items())}
+        groups[intent or "(none)"].append(m)
+    out["per_intent"] = {k: {"followed": _mean(m["followed"] for m in v), "all": float(np.mean([m["all"] for m in v])),
+                             "n": len(v)} for k, v in sorted(groups.items())}
     return out
 
 

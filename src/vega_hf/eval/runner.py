@@ -6,6 +6,8 @@ method's chosen plan per example is scored with the PDM scorer on the example's 
 route of the example's intent; "default" when the intent has no route), labelled with the rule-based
 annotator and compared with the labels of the ground-truth future over the same 4 s horizon (the
 instruction describes that future; its stored labels, read off 5 s, are kept as ``instr_<axis>``).
+Instruction following (``match_instructed``, summarised as ``followed``) counts only the axes the example's
+instruction asks for (:func:`vega_hf.eval.instruction.instructed_axes`); ``match_all`` counts every axis.
 
 Selection among N plans: ``select="first"`` takes the planner's own choice (its ``selected_index``) or plan
 0; ``select="pdm"`` takes the best of the N by the PDM scorer, which reads the scene's ground-truth
@@ -23,7 +25,8 @@ import numpy as np
 from ..data.instructions import DEFAULT_INSTRUCTION
 from ..sim.geometry import SceneGeometry
 from .baselines import example_poses, example_velocity
-from .instruction import AXES, instruction_accuracy, label_matches, open_loop_errors, plan_labels, scene_diversity
+from .instruction import (AXES, followed, instructed_axes, instruction_accuracy, label_matches, open_loop_errors,
+                          plan_labels, scene_diversity)
 from .pdm import METRIC_COLUMNS, PDMConfig, score_plans
 from .scene import ScenePrimitives, prepare_scene
 
@@ -148,7 +151,13 @@ def _example_row(method: Method, ex, instruction, plan, idx, selection, pdm_row,
         row[f"pred_{axis}"] = pred[axis]
         row[f"target_{axis}"] = target.get(axis, "")
         row[f"instr_{axis}"] = stored.get(axis, "")
-    matches = label_matches(pred, target) if set(AXES) <= set(target) else {k: math.nan for k in AXES + ("all",)}
+    # Judged on what the example's instruction asked, whatever instruction this method was given.
+    axes = instructed_axes(ex.get("instruction_source", ""), ex.get("intent", ""))
+    row["instructed_axes"] = "+".join(axes)
+    if set(AXES) <= set(target):
+        matches = label_matches(pred, target) | {"instructed": followed(pred, target, axes)}
+    else:
+        matches = {k: math.nan for k in AXES + ("all", "instructed")}
     row.update({f"match_{k}": v for k, v in matches.items()})
     errors = open_loop_errors(plan[None], poses[4:12][None])
     row.update({k: float(v[0]) for k, v in errors.items()})
@@ -175,7 +184,8 @@ def _summarise(method: Method, rows: list[dict], plans: np.ndarray, config: Eval
         "n": len(rows),
         "n_scored": len(scored),
         "pdm": {k: mean(k) for k in PDM_COLUMNS},
-        "instruction": instruction_accuracy(preds, targets, [r["intent"] for r in labelled]),
+        "instruction": instruction_accuracy(preds, targets, [r["intent"] for r in labelled],
+                                            [tuple(a for a in r["instructed_axes"].split("+") if a) for r in labelled]),
         "open_loop": {k: mean(k) for k in OPEN_LOOP_COLUMNS},
         "diversity": scene_diversity([r["token"] for r in rows], plans,
                                      [{a: r[f"pred_{a}"] for a in AXES} for r in rows]),

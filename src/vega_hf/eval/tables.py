@@ -82,16 +82,20 @@ def summary_to_markdown(summary: dict, meta: dict | None = None) -> str:
         cells = [_fmt(s["pdm"].get(c), 100.0) for c in PDM_SHOWN]
         lines.append(f"| {name} | {sel} | {s['n_scored']} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("| method | instr. acc. all | speed | turn | lane change | pairwise ADE (m) | "
+    lines.append("| method | instr. followed (n) | all axes | speed | turn | lane change | pairwise ADE (m) | "
                  + " | ".join(c.replace("_", " ") for c in OPEN_LOOP_SHOWN) + " |")
-    lines.append("|---|---|---|---|---|---|" + "---|" * len(OPEN_LOOP_SHOWN))
+    lines.append("|---|---|---|---|---|---|---|" + "---|" * len(OPEN_LOOP_SHOWN))
     for name, s in summary.items():
         ins = s["instruction"]
-        cells = [_fmt(ins.get(k), 100.0) for k in ("all", "speed", "turn", "lane_change")]
+        cells = [f"{_fmt(ins.get('followed'), 100.0)} ({ins.get('n_followed', '–')})"]
+        cells += [_fmt(ins.get(k), 100.0) for k in ("all", "speed", "turn", "lane_change")]
         cells.append(_fmt(s["diversity"].get("pairwise_ade"), 1.0, 2))
         cells += [_fmt(s["open_loop"].get(c), 1.0, 2) for c in OPEN_LOOP_SHOWN]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     notes = [f"- {name}: {s['description']}" for name, s in summary.items() if s.get("description")]
+    notes.append("- instr. followed: the plan's labels agree with the ground-truth future's on the axes the "
+                 "example's instruction asks for, over the n examples whose instruction asks for any (not the "
+                 "default instruction); all axes / speed / turn / lane change: agreement over every example.")
     if any(s["selection"].startswith("best_of_n") for s in summary.values()):
         notes.append("- best_of_n_*: the best of N plans by the PDM scorer, which reads the scene's "
                      "ground-truth geometry (an oracle selection, reported as such).")
