@@ -34,6 +34,7 @@ import numpy as np
 from ..data.instructions import classify_trajectory
 
 AXES = ("speed", "turn", "lane_change")
+L2_TIMES = {"l2_1s": 1, "l2_2s": 3, "l2_3s": 5, "l2_4s": 7}
 
 
 def instructed_axes(instruction_source: str, intent: str = "") -> tuple[str, ...]:
@@ -54,7 +55,6 @@ def instructed_axes(instruction_source: str, intent: str = "") -> tuple[str, ...
         if intent in INTENT_LABELS:
             return tuple(a for a in AXES if a in INTENT_LABELS[intent])
     return AXES
-L2_TIMES = {"l2_1s": 1, "l2_2s": 3, "l2_3s": 5, "l2_4s": 7}
 
 
 def plan_labels(plan, history=None, velocity=None) -> dict[str, str]:
