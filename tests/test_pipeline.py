@@ -9,6 +9,7 @@ import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
 from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
 
+from vega_hf import poses as P
 from vega_hf.pipeline_guidance import guide_actions, guide_image, make_scheduler
 from vega_hf.pipeline_vega import VegaPipeline
 from vega_hf.processing_vega import (build_context, clean_action_block, noisy_action_block, noisy_image_block,
@@ -84,6 +85,20 @@ def test_cached_sampling_equals_full_recompute_reference(tok, interleave):
     assert (ref - noise).abs().max() > 0.1  # the model moved the sample
     torch.testing.assert_close(out.actions, ref, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(nocache.actions, ref, atol=2e-5, rtol=1e-4)
+
+
+def test_constant_velocity_prior_plans_are_the_actions_added_to_the_last_past_delta(tok):
+    pipe = make_pipe(tok, history_actions="interleave", action_prior="constant_velocity")
+    std = torch.tensor(pipe.model.config.action_std, dtype=torch.float64)
+    past = np.array([[[1.0, 0.01, 0.0], [1.2, 0.0, 0.02], [1.1, -0.02, 0.01]], np.zeros((3, 3))])
+    noise = torch.randn(2, 2, 8, 3, generator=torch.Generator().manual_seed(0))
+    out = pipe([frames(1), frames(2)], [INSTRUCTIONS[1], INSTRUCTIONS[3]], latents=noise, num_trajectories=2,
+               past_actions=past, num_inference_steps=3, output_type="pt")
+    for b in range(2):
+        for n in range(2):
+            deltas = out.actions[b, n].double() * std + torch.as_tensor(past[b, -1])
+            torch.testing.assert_close(out.trajectories[b, n].double(), P.deltas_to_poses(deltas), atol=1e-5,
+                                       rtol=1e-5)
 
 
 def test_denoising_steps_reuse_one_sequence_layout(tok, monkeypatch):

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from helpers import random_inputs, tiny_config, tiny_tokenizer
@@ -250,6 +251,35 @@ def test_action_helpers_against_hand_computed_values():
     past = past_actions_from_poses(hist, config)
     assert torch.allclose(past[:, 0], torch.full((2,), (5.0 - 2.2210) / 1.4761, dtype=torch.float64))
     assert math.isclose(float(past[0, 2]), (0 - 0.0106) / 0.0563, rel_tol=1e-9)
+
+
+def test_constant_velocity_prior_offsets_the_plan_from_the_last_past_delta():
+    config = tiny_config(history_actions="interleave", action_prior="constant_velocity")
+    std = torch.tensor(config.action_std, dtype=torch.float64)
+    past = torch.tensor([[3.0, 0.0, 0.0], [2.0, 0.1, 0.02], [1.0, 0.05, 0.01]], dtype=torch.float64)
+    # Continuing the last 0.5 s of motion (1 m, 0.05 m left, 0.01 rad per step) is the all-zero action.
+    cv = P.deltas_to_poses(past[-1:].repeat(8, 1))
+    assert torch.allclose(plan_to_actions(cv, config, past), torch.zeros(8, 3, dtype=torch.float64), atol=1e-12)
+    # A stopped car given zero actions stays exactly where it is.
+    stopped = torch.zeros(3, 3, dtype=torch.float64)
+    assert torch.equal(actions_to_plan(torch.zeros(8, 3, dtype=torch.float64), config, stopped),
+                       torch.zeros(8, 3, dtype=torch.float64))
+    deltas = torch.tensor([[1.5, 0.0, 0.0]] * 4 + [[0.0, 0.0, 0.0]] * 4, dtype=torch.float64)
+    actions = plan_to_actions(P.deltas_to_poses(deltas), config, past)
+    assert torch.allclose(actions, (deltas - past[-1]) / std, atol=1e-12)
+    # Batched (B, N, T, A) plans with (B, 1, K-1, A) past deltas, numpy and torch alike.
+    batch = actions.expand(2, 3, 8, 3)
+    plans = actions_to_plan(batch, config, torch.stack([past, stopped])[:, None])
+    assert torch.allclose(plans[0, 1], P.deltas_to_poses(deltas), atol=1e-9)
+    assert torch.allclose(plans[1, 2], P.deltas_to_poses(deltas - past[-1]), atol=1e-9)
+    np_actions = plan_to_actions(P.deltas_to_poses(deltas).numpy(), config, past.numpy())
+    assert np.allclose(np_actions, actions.numpy(), atol=1e-12)
+    with pytest.raises(ValueError, match="past_deltas"):
+        plan_to_actions(cv, config)
+    with pytest.raises(ValueError, match="action_prior"):
+        tiny_config(action_prior="constant_velocity")  # without interleaved past actions
+    with pytest.raises(ValueError, match="action_prior"):
+        tiny_config(history_actions="interleave", action_prior="last")
 
 
 def test_frames_to_training_step_end_to_end():

@@ -99,6 +99,17 @@ def test_example_targets_match_hand_computed_deltas():
     torch.testing.assert_close(out6["target_actions"] * torch.tensor(cfg6.action_std) + torch.tensor(cfg6.action_mean),
                                want_plan, atol=1e-5, rtol=0)
     assert out6["past_actions"].shape == (5, 3)
+    # Constant-velocity prior: the target is the offset from the last past delta (frame 4 -> 5), so a
+    # trajectory that keeps its speed and yaw rate has all-zero targets and a speed change does not.
+    cfg_cv = VegaConfig.tiny(history_actions="interleave", interleave_length=6, action_prior="constant_velocity")
+    cv = example_targets({"poses": poses}, cfg_cv, frame_window(cfg_cv))
+    torch.testing.assert_close(cv["target_actions"], torch.zeros(8, 3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(cv["past_actions"], out6["past_actions"])
+    braking = poses.copy()
+    braking[6:] = braking[5]  # stops dead after "now"
+    cv_stop = example_targets({"poses": braking}, cfg_cv, frame_window(cfg_cv))["target_actions"]
+    last = torch.as_tensor(P.poses_to_deltas(local[5:6], start=local[4]), dtype=torch.float32)
+    torch.testing.assert_close(cv_stop, (-last / torch.tensor(cfg_cv.action_std)).expand(8, 3), atol=1e-5, rtol=0)
 
 
 # ---------------------------------------------------------------------------------------------------- EMA

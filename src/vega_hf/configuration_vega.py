@@ -19,6 +19,10 @@ EXPERT_NAMES = ("und", "gen", "act")
 PLANNER_EXPERTS = ("act", "und", "gen")  # act = action expert; und = "use VLM"; gen = "use diffusion"
 WORLD_MODELS = ("none", "plan_end", "next_frame", "random_frame")
 HISTORY_ACTIONS = ("none", "interleave")
+# What the model's actions are offsets from (see processing_inputs.plan_to_actions): "mean" = the paper's
+# (delta - action_mean) / action_std; "constant_velocity" = (delta - last past delta) / action_std, i.e. the
+# residual over repeating the ego's last 0.5 s of motion (constant speed and yaw rate).
+ACTION_PRIORS = ("mean", "constant_velocity")
 LOSS_TYPES = ("velocity", "epsilon")  # velocity = code release (eps - x0); epsilon = paper's written loss
 
 # Marker tokens, in the order `processing_vega.train_tokenizer` assigns ids 0..6 in small tokenizers.
@@ -82,6 +86,8 @@ class VegaConfig(PreTrainedConfig):
         (64 tokens per side), ``vae_downsample`` (8);
       * images fed to the model: ``vae_image_max_size`` / ``vit_image_max_size`` (long side, pixels);
       * actions: ``action_dim`` (3), ``action_horizon`` (8 steps of 0.5 s), ``action_mean`` / ``action_std``,
+        ``action_prior`` (what the normalised actions are offsets from: ``"mean"`` as in the paper, or
+        ``"constant_velocity"``, the last past delta, which needs ``history_actions="interleave"``),
         ``max_action_positions`` (32), ``num_history_frames`` (4);
       * prompt: ``prompt_template``, ``default_instruction``, ``future_frame_template``,
         ``max_instruction_tokens`` and the special token ids;
@@ -135,6 +141,7 @@ class VegaConfig(PreTrainedConfig):
     max_action_positions: int = 32
     action_mean: list | None = None
     action_std: list | None = None
+    action_prior: str = "mean"
     num_history_frames: int = 4
 
     # Prompt and special tokens (Qwen2.5 ids; the two action markers are appended at 151665 / 151666).
@@ -187,6 +194,11 @@ class VegaConfig(PreTrainedConfig):
         _check_choice("planner_expert", self.planner_expert, PLANNER_EXPERTS)
         _check_choice("world_model", self.world_model, WORLD_MODELS)
         _check_choice("history_actions", self.history_actions, HISTORY_ACTIONS)
+        _check_choice("action_prior", self.action_prior, ACTION_PRIORS)
+        if self.action_prior == "constant_velocity" and self.history_actions != "interleave":
+            raise ValueError("VegaConfig.action_prior='constant_velocity' offsets the plan from the last past "
+                             "action, so it needs history_actions='interleave' (got "
+                             f"{self.history_actions!r})")
         _check_choice("loss_type", self.loss_type, LOSS_TYPES)
         for name in ("num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim", "vocab_size",
                      "latent_channels", "latent_patch_size", "max_latent_size", "vae_downsample", "action_dim",

@@ -25,12 +25,18 @@ OUTPUT_TYPES = ("np", "pt", "pil", "latent")
 @dataclass
 class VegaRequest:
     """A checked call: ``frames[b]`` the K frames of scene b; ``instructions[b]`` its text (None = the
-    config's default instruction); ``past_actions`` (B, K-1, A) normalised deltas or None."""
+    config's default instruction); ``past_deltas`` (B, K-1, A) raw float64 past deltas or None."""
 
     frames: list
     instructions: list
-    past_actions: torch.Tensor | None
+    past_deltas: torch.Tensor | None
     scenes: list
+    config: VegaConfig
+
+    @property
+    def past_actions(self) -> torch.Tensor | None:
+        """(B, K-1, A) float32 normalised past deltas (what the model reads), or None."""
+        return None if self.past_deltas is None else normalise(self.past_deltas, self.config).float()
 
     @property
     def batch_size(self) -> int:
@@ -139,7 +145,7 @@ def check_instructions(instruction, batch_size: int) -> list:
 
 def check_past_actions(past_actions, config: VegaConfig, batch_size: int) -> torch.Tensor | None:
     """Raw past deltas (m, m, rad per 0.5 s step, each in the frame of the previous pose; oldest first):
-    (B, K-1, A), or (K-1, A) for one scene -> normalised float32 (B, K-1, A)."""
+    (B, K-1, A), or (K-1, A) for one scene -> float64 (B, K-1, A), still raw."""
     shape = (config.num_history_frames - 1, config.action_dim)
     if config.history_actions == "none":
         if past_actions is not None:
@@ -160,7 +166,7 @@ def check_past_actions(past_actions, config: VegaConfig, batch_size: int) -> tor
         raise ValueError(f"past_actions: expected shape {(batch_size, *shape)}, got {tuple(x.shape)}")
     if not torch.isfinite(x).all():
         raise ValueError("past_actions: expected finite values")
-    return normalise(x, config).float()
+    return x
 
 
 def check_scale(name: str, value) -> float:
@@ -218,4 +224,4 @@ def check_request(config: VegaConfig, images, instruction, past_actions, scenes)
         scenes = [None] * b
     elif not isinstance(scenes, (list, tuple)) or len(scenes) != b:
         raise ValueError(f"scenes: expected a list with one entry per scene ({b})")
-    return VegaRequest(frames=frames, instructions=texts, past_actions=past, scenes=list(scenes))
+    return VegaRequest(frames=frames, instructions=texts, past_deltas=past, scenes=list(scenes), config=config)

@@ -65,7 +65,8 @@ class VegaPipelineOutput(BaseOutput):
     Attributes:
         trajectories: (B, N, T, 3) poses (x m, y m, heading rad) in the current ego frame, 0.5 s apart
             (numpy float64; torch float32 for ``output_type`` "pt" / "latent").
-        actions: (B, N, T, 3) the same plans as normalised per-step deltas (the model's action space).
+        actions: (B, N, T, 3) the same plans as normalised per-step deltas (the model's action space: offsets
+            from ``config.action_prior``, see :func:`vega_hf.processing_inputs.plan_to_actions`).
         selected_index: (B,) the plan ``select`` chose per scene (0 without ``select``); the future image
             continues that plan.
         future_images: with ``generate_future_image``: the predicted front image at the world-model frame
@@ -313,7 +314,8 @@ class VegaPipeline(DiffusionPipeline):
             latents = randn_tensor((b, n, t, a), generator=generator, device=device, dtype=torch.float32)
         actions = self.sample_actions(evaluator, table, latents.to(device), [c for c in table.names if c in act_ctx],
                                       num_inference_steps, timestep_shift, s_text, s_img).float().cpu()
-        trajectories = actions_to_plan(actions.double(), config)
+        past = None if request.past_deltas is None else request.past_deltas[:, None]  # (B, 1, K-1, A): per plan
+        trajectories = actions_to_plan(actions.double(), config, past)
 
         # 4. Best-of-N.
         selected = torch.zeros(b, dtype=torch.long)

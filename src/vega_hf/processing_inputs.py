@@ -8,7 +8,9 @@ Conventions:
   * patches are flattened (row-in-patch, col-in-patch, channel), as BAGEL's patchify does for both the ViT
     pixels and the VAE latents;
   * actions are per-step deltas (dx, dy, dtheta), each in the frame of the previous pose
-    (:mod:`vega_hf.poses`), normalised with the config's mean / std.
+    (:mod:`vega_hf.poses`), normalised as ``(delta - prior) / action_std``; the prior is ``action_mean``
+    (the paper) or, with ``action_prior="constant_velocity"``, the last past delta repeated, so that an
+    all-zero plan continues the ego's current speed and yaw rate (a stopped car stays exactly stopped).
 """
 
 from __future__ import annotations
@@ -129,14 +131,36 @@ def denormalise(actions, config: VegaConfig):
     return P.denormalise_actions(actions, config.action_mean, config.action_std)
 
 
-def plan_to_actions(plan_poses, config: VegaConfig):
-    """(..., T, 3) future poses in the current ego frame -> (..., T, 3) normalised per-step deltas."""
-    return normalise(P.poses_to_deltas(plan_poses), config)
+def _prior(deltas, config: VegaConfig, past_deltas):
+    """The raw delta the normalised actions are offsets from, broadcastable to ``deltas`` (..., T, 3):
+    ``action_mean`` for ``action_prior="mean"``; the last of ``past_deltas`` (..., K-1, 3) (raw, oldest first)
+    for ``"constant_velocity"``."""
+    if config.action_prior == "mean":
+        value = config.action_mean
+    elif past_deltas is None:
+        raise ValueError("past_deltas: required with config.action_prior='constant_velocity' (the plan is an "
+                         "offset from the last past action); got None")
+    else:
+        value = past_deltas[..., -1:, :]
+    if isinstance(deltas, torch.Tensor):
+        return torch.as_tensor(value, dtype=deltas.dtype, device=deltas.device)
+    return np.asarray(value, dtype=deltas.dtype)
 
 
-def actions_to_plan(actions, config: VegaConfig):
-    """(..., T, 3) normalised deltas -> (..., T, 3) poses (x, y, heading) in the current ego frame."""
-    return P.deltas_to_poses(denormalise(actions, config))
+def plan_to_actions(plan_poses, config: VegaConfig, past_deltas=None):
+    """(..., T, 3) future poses in the current ego frame -> (..., T, 3) normalised per-step deltas
+    ``(delta - prior) / action_std`` (the prior: see :func:`_prior`; ``past_deltas`` (..., K-1, 3) raw)."""
+    deltas = P.poses_to_deltas(plan_poses)
+    prior = _prior(deltas, config, past_deltas)
+    return P.normalise_actions(deltas, prior, config.action_std)
+
+
+def actions_to_plan(actions, config: VegaConfig, past_deltas=None):
+    """(..., T, 3) normalised deltas -> (..., T, 3) poses (x, y, heading) in the current ego frame; inverse
+    of :func:`plan_to_actions` for the same ``past_deltas``."""
+    zero = [0.0] * config.action_dim
+    return P.deltas_to_poses(P.denormalise_actions(actions, zero, config.action_std)
+                             + _prior(actions, config, past_deltas))
 
 
 def past_actions_from_poses(history_poses, config: VegaConfig):

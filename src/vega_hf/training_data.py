@@ -94,10 +94,12 @@ def example_targets(example, config: VegaConfig, window: FrameWindow) -> dict:
         raise ValueError(f"example['poses'] must be ({NUM_POSES}, 3), got {poses.shape}")
     local = P.global_to_local(poses, poses[window.current])  # the sample's "now" becomes (0, 0, 0)
     plan = local[window.current + 1: window.current + 1 + config.action_horizon]
-    out = {"target_actions": torch.as_tensor(plan_to_actions(plan, config), dtype=torch.float32), "past_actions": None}
+    past_deltas, out = None, {"past_actions": None}
     if config.history_actions == "interleave":
         hist = local[list(window.frames)]
+        past_deltas = P.poses_to_deltas(hist[1:], start=hist[0])  # raw, the prior of action_prior="constant_velocity"
         out["past_actions"] = torch.as_tensor(past_actions_from_poses(hist, config), dtype=torch.float32)
+    out["target_actions"] = torch.as_tensor(plan_to_actions(plan, config, past_deltas), dtype=torch.float32)
     return out
 
 
