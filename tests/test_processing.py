@@ -8,9 +8,9 @@ import torch
 from helpers import random_inputs, tiny_config, tiny_tokenizer
 
 from vega_hf import poses as P
-from vega_hf.processing_inputs import (actions_to_plan, check_tokenizer, fit_size, grid_position_ids,
-                                       past_actions_from_poses, patchify, plan_to_actions, resize_image,
-                                       tokenize_prompt, unpatchify)
+from vega_hf.processing_inputs import (actions_to_plan, check_tokenizer, fit_size, from_action_space,
+                                       grid_position_ids, past_actions_from_poses, patchify, plan_to_actions,
+                                       resize_image, to_action_space, tokenize_prompt, unpatchify)
 from vega_hf.processing_vega import (Block, build_context, build_training_sample, clean_action_block, join,
                                      noisy_action_block, noisy_image_block, pack)
 
@@ -280,6 +280,29 @@ def test_constant_velocity_prior_offsets_the_plan_from_the_last_past_delta():
         tiny_config(action_prior="constant_velocity")  # without interleaved past actions
     with pytest.raises(ValueError, match="action_prior"):
         tiny_config(history_actions="interleave", action_prior="last")
+
+
+def test_companded_dx_against_hand_computed_values():
+    config = tiny_config(history_actions="interleave", action_prior="constant_velocity", action_dx_knee=2.0,
+                         action_mean=[2.5, 0.0, 0.0], action_std=[0.8, 0.1, 0.05])
+    dx = torch.tensor([-3.0, -0.5, 0.0, 0.25, 2.0, 5.0], dtype=torch.float64)
+    deltas = torch.stack([dx, torch.full_like(dx, 0.1), torch.full_like(dx, 0.01)], -1)
+    # sqrt(|dx| * 2) below the 2 m knee, (|dx| + 2) / 2 above, sign kept; dy and dtheta untouched.
+    want = torch.tensor([-2.5, -1.0, 0.0, math.sqrt(0.5), 2.0, 3.5], dtype=torch.float64)
+    space = to_action_space(deltas, config)
+    assert torch.allclose(space[:, 0], want, atol=1e-12) and torch.equal(space[:, 1:], deltas[:, 1:])
+    assert torch.allclose(from_action_space(space, config), deltas, atol=1e-12)
+    assert np.allclose(to_action_space(deltas.numpy(), config), space.numpy(), atol=1e-12)
+    # Past actions are normalised in that space; plan targets are offsets from the companded last past step.
+    past = deltas[3:6]  # last past step: dx 5 m
+    hist = torch.cat([torch.zeros(1, 3, dtype=torch.float64), P.deltas_to_poses(past)])
+    assert torch.allclose(past_actions_from_poses(hist, config)[:, 0], (want[3:6] - 2.5) / 0.8, atol=1e-9)
+    plan = P.deltas_to_poses(deltas[:1].expand(8, 3) * torch.tensor([0.0, 1.0, 1.0], dtype=torch.float64))
+    actions = plan_to_actions(plan, config, past)  # stopping dead from 5 m per step
+    assert torch.allclose(actions[:, 0], torch.full((8,), (0.0 - 3.5) / 0.8, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(actions_to_plan(actions, config, past), plan, atol=1e-9)
+    with pytest.raises(ValueError, match="action_dx_knee"):
+        tiny_config(action_dx_knee=0.0)
 
 
 def test_frames_to_training_step_end_to_end():

@@ -264,6 +264,7 @@ def test_export_writes_an_ema_pipeline_with_card(data_path, tmp_path):
     assert info["training"]["steps"] == 2 and info["data"]["examples"] == 8
     card = (tmp_path / "card.md").read_text()
     assert "2 optimiser steps" in card and "Not evaluated yet" in card
+    assert "history actions `none`, action prior `mean`." in card and info["model"]["action_dx_knee"] is None
     rows = synthetic_rows(1, seed=5)
     out = pipe(images=list(rows[0]["history_images"]), instruction="Turn left.", num_inference_steps=3,
                generator=torch.Generator().manual_seed(0))

@@ -88,6 +88,9 @@ class VegaConfig(PreTrainedConfig):
       * actions: ``action_dim`` (3), ``action_horizon`` (8 steps of 0.5 s), ``action_mean`` / ``action_std``,
         ``action_prior`` (what the normalised actions are offsets from: ``"mean"`` as in the paper, or
         ``"constant_velocity"``, the last past delta, which needs ``history_actions="interleave"``),
+        ``action_dx_knee`` (None: dx linear; a length k in m: dx companded to ``sqrt(|dx| k)`` below k and
+        ``(|dx| + k) / 2`` above, so that speeds near standstill get more of the action range; the mean / std
+        of dx are then in that space),
         ``max_action_positions`` (32), ``num_history_frames`` (4);
       * prompt: ``prompt_template``, ``default_instruction``, ``future_frame_template``,
         ``max_instruction_tokens`` and the special token ids;
@@ -142,6 +145,7 @@ class VegaConfig(PreTrainedConfig):
     action_mean: list | None = None
     action_std: list | None = None
     action_prior: str = "mean"
+    action_dx_knee: float | None = None
     num_history_frames: int = 4
 
     # Prompt and special tokens (Qwen2.5 ids; the two action markers are appended at 151665 / 151666).
@@ -216,6 +220,9 @@ class VegaConfig(PreTrainedConfig):
         if self.action_horizon > self.max_action_positions:
             raise ValueError(f"VegaConfig.action_horizon ({self.action_horizon}) must be <= max_action_positions "
                              f"({self.max_action_positions})")
+        knee = self.action_dx_knee
+        if knee is not None and (isinstance(knee, bool) or not isinstance(knee, (int, float)) or not knee > 0):
+            raise ValueError(f"VegaConfig.action_dx_knee must be None or a length > 0 in m, got {knee!r}")
         for name in ("action_mean", "action_std"):
             if len(getattr(self, name)) != self.action_dim:
                 raise ValueError(f"VegaConfig.{name} must have action_dim={self.action_dim} entries")

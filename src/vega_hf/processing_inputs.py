@@ -121,20 +121,50 @@ def grid_position_ids(grid: tuple[int, int], side: int) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------------- actions
 
 
+def _where(cond, a, b):
+    return torch.where(cond, a, b) if isinstance(cond, torch.Tensor) else np.where(cond, a, b)
+
+
+def _with_dx(dx, deltas):
+    """(..., 1) dx joined with ``deltas[..., 1:]``."""
+    if isinstance(deltas, torch.Tensor):
+        return torch.cat([dx, deltas[..., 1:]], -1)
+    return np.concatenate([dx, deltas[..., 1:]], axis=-1)
+
+
+def to_action_space(deltas, config: VegaConfig):
+    """(..., 3) raw deltas -> the space the mean / std apply in: dx companded when ``config.action_dx_knee``
+    is set (``sqrt(|dx| k)`` below the knee k, ``(|dx| + k) / 2`` above: continuous, slope 1/2 at k)."""
+    k = config.action_dx_knee
+    if k is None:
+        return deltas
+    a = abs(deltas[..., :1])
+    return _with_dx(_where(a < k, (a * k) ** 0.5, (a + k) / 2) * ((deltas[..., :1] > 0) * 2.0 - 1.0), deltas)
+
+
+def from_action_space(values, config: VegaConfig):
+    """Inverse of :func:`to_action_space`."""
+    k = config.action_dx_knee
+    if k is None:
+        return values
+    a = abs(values[..., :1])
+    return _with_dx(_where(a < k, a * a / k, 2 * a - k) * ((values[..., :1] > 0) * 2.0 - 1.0), values)
+
+
 def normalise(deltas, config: VegaConfig):
-    """(..., 3) raw deltas (m, m, rad per 0.5 s step) -> normalised."""
-    return P.normalise_actions(deltas, config.action_mean, config.action_std)
+    """(..., 3) raw deltas (m, m, rad per 0.5 s step) -> normalised ``(space(delta) - mean) / std``."""
+    return P.normalise_actions(to_action_space(deltas, config), config.action_mean, config.action_std)
 
 
 def denormalise(actions, config: VegaConfig):
-    """(..., 3) normalised actions -> raw deltas."""
-    return P.denormalise_actions(actions, config.action_mean, config.action_std)
+    """(..., 3) normalised actions -> raw deltas (inverse of :func:`normalise`)."""
+    return from_action_space(P.denormalise_actions(actions, config.action_mean, config.action_std), config)
 
 
 def _prior(deltas, config: VegaConfig, past_deltas):
-    """The raw delta the normalised actions are offsets from, broadcastable to ``deltas`` (..., T, 3):
-    ``action_mean`` for ``action_prior="mean"``; the last of ``past_deltas`` (..., K-1, 3) (raw, oldest first)
-    for ``"constant_velocity"``."""
+    """What the normalised actions are offsets from, in the action space (:func:`to_action_space`),
+    broadcastable to ``deltas`` (..., T, 3): ``action_mean`` for ``action_prior="mean"``; the last of
+    ``past_deltas`` (..., K-1, 3) (raw, oldest first) for ``"constant_velocity"``."""
     if config.action_prior == "mean":
         value = config.action_mean
     elif past_deltas is None:
@@ -143,24 +173,25 @@ def _prior(deltas, config: VegaConfig, past_deltas):
     else:
         value = past_deltas[..., -1:, :]
     if isinstance(deltas, torch.Tensor):
-        return torch.as_tensor(value, dtype=deltas.dtype, device=deltas.device)
-    return np.asarray(value, dtype=deltas.dtype)
+        value = torch.as_tensor(value, dtype=deltas.dtype, device=deltas.device)
+    else:
+        value = np.asarray(value, dtype=deltas.dtype)
+    return value if config.action_prior == "mean" else to_action_space(value, config)
 
 
 def plan_to_actions(plan_poses, config: VegaConfig, past_deltas=None):
     """(..., T, 3) future poses in the current ego frame -> (..., T, 3) normalised per-step deltas
-    ``(delta - prior) / action_std`` (the prior: see :func:`_prior`; ``past_deltas`` (..., K-1, 3) raw)."""
-    deltas = P.poses_to_deltas(plan_poses)
-    prior = _prior(deltas, config, past_deltas)
-    return P.normalise_actions(deltas, prior, config.action_std)
+    ``(space(delta) - prior) / action_std`` (prior: see :func:`_prior`; ``past_deltas`` (..., K-1, 3) raw)."""
+    deltas = to_action_space(P.poses_to_deltas(plan_poses), config)
+    return P.normalise_actions(deltas, _prior(deltas, config, past_deltas), config.action_std)
 
 
 def actions_to_plan(actions, config: VegaConfig, past_deltas=None):
     """(..., T, 3) normalised deltas -> (..., T, 3) poses (x, y, heading) in the current ego frame; inverse
     of :func:`plan_to_actions` for the same ``past_deltas``."""
     zero = [0.0] * config.action_dim
-    return P.deltas_to_poses(P.denormalise_actions(actions, zero, config.action_std)
-                             + _prior(actions, config, past_deltas))
+    space = P.denormalise_actions(actions, zero, config.action_std) + _prior(actions, config, past_deltas)
+    return P.deltas_to_poses(from_action_space(space, config))
 
 
 def past_actions_from_poses(history_poses, config: VegaConfig):

@@ -20,7 +20,7 @@ tags: [driving, planning, instruction-following, world-model, vega]
 
 ## Model
 - Vega Mixture-of-Transformers, {layers} layers, experts {experts} (widths {widths}); planner expert `{planner}`,
-  world model `{world_model}`, history actions `{history_actions}`, action prior `{action_prior}`.
+  world model `{world_model}`, history actions `{history_actions}`, action prior {action_prior}.
 - Parameters: {params_total:,} ({params_trainable:,} trained).
 - Inputs: 4 front-camera frames (VAE {vae_image} px, ViT {vit_image} px long side) and an instruction; output: an
   8-step plan (0.5 s steps, 4 s) and optionally the predicted front image at the end of the plan.
@@ -66,13 +66,18 @@ def evaluation_markdown(evaluations: dict | None) -> str:
     return "\n".join(parts)
 
 
-def _action_prior(info) -> str:
-    """``action_prior`` of the run (run_info files written before the field existed: from the recipe, else the
-    default ``"mean"``)."""
-    if "action_prior" in info["model"]:
-        return info["model"]["action_prior"]
+def _model_field(info, name: str, default):
+    """``name`` of the run's model (run_info files written before the field existed: from the recipe, else
+    ``default``)."""
+    if name in info["model"]:
+        return info["model"][name]
     recipe_model = ((info.get("config") or {}).get("model") or {}).get("config") or {}
-    return recipe_model.get("action_prior", "mean")
+    return recipe_model.get(name, default)
+
+
+def _action_space(info) -> str:
+    knee = _model_field(info, "action_dx_knee", None)
+    return f"`{_model_field(info, 'action_prior', 'mean')}`" + ("" if knee is None else f", dx companded below {knee} m")
 
 
 def render_model_card(info: dict, evaluations: dict | None = None, description: str | None = None) -> str:
@@ -86,7 +91,7 @@ def render_model_card(info: dict, evaluations: dict | None = None, description: 
     return TEMPLATE.format(
         name=info["name"], description=description or "A Vega planner trained with the vega-hf recipe.",
         layers=m["layers"], experts=", ".join(m["experts"]), widths=m["widths"], planner=m["planner_expert"],
-        world_model=m["world_model"], history_actions=m["history_actions"], action_prior=_action_prior(info),
+        world_model=m["world_model"], history_actions=m["history_actions"], action_prior=_action_space(info),
         params_total=m["parameters"]["total"], params_trainable=m["parameters"]["trainable"],
         vae_image=m["vae_image"], vit_image=m["vit_image"], vocab_size=m["vocab_size"],
         recipe=info.get("recipe") or "(in code)", data=f"{src}, split `{data['split']}`, {data['examples']:,} examples",

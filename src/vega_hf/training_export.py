@@ -129,6 +129,7 @@ def run_info(trainer, result) -> dict:
                   "widths": {e: mc.expert_config(e).hidden_size for e in mc.expert_names},
                   "layers": mc.num_hidden_layers, "planner_expert": mc.planner_expert, "world_model": mc.world_model,
                   "history_actions": mc.history_actions, "action_prior": mc.action_prior,
+                  "action_dx_knee": mc.action_dx_knee,
                   "vae_image": mc.vae_image_max_size,
                   "vit_image": mc.vit_image_max_size, "vocab_size": len(trainer.tokenizer)},
         "data": {"source": cfg.data.source, "split": cfg.data.split, "sim_config": cfg.data.sim_config,
