@@ -23,7 +23,9 @@ def test_embedded_folder_is_complete_and_loads_without_missing_keys():
     assert {"model", "vae", "scheduler", "tokenizer"} <= set(index)
     model, info = VegaModel.from_pretrained(str(ASSET / "model"), output_loading_info=True)
     assert not info["missing_keys"] and not info["unexpected_keys"]
-    assert model.config.history_actions == "interleave"  # the recipe's choice (recipes/configs/sim_vega.yaml)
+    # The recipe's choices (recipes/configs/sim_vega.yaml).
+    assert model.config.history_actions == "interleave" and model.config.action_prior == "constant_velocity"
+    assert model.config.action_dx_knee == 2.0
     assert all(p.suffix != ".bin" for p in ASSET.rglob("*"))  # weights only as safetensors
 
 
@@ -41,5 +43,5 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
         rows += demo.score_requests(scene, requests, plans)
     follows = np.mean([r["follows"] for r in rows])
     pdms = np.mean([r["pdms"] for r in rows])
-    # Measured when the asset was committed: 20 of 24 plans follow (0.83), mean PDMS 0.96.
-    assert len(rows) == 24 and follows >= 0.7 and pdms >= 0.85, (follows, pdms, rows)
+    # Measured when the asset was committed: 23 of 24 plans follow (0.96), mean PDMS 0.92.
+    assert len(rows) == 24 and follows >= 0.8 and pdms >= 0.85, (follows, pdms, rows)

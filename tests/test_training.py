@@ -293,3 +293,5 @@ def test_model_card_includes_evaluation_tables(tmp_path):
     out = write_model_card(tmp_path / "run_info.json", tmp_path / "card.md", {"sim test": tmp_path / "summary.json"})
     card = out.read_text()
     assert "### sim test" in card and "| expert |" in card and "loss 0.5000" in card and "lr 0.001" in card
+    # A run_info without the action-space fields takes them from the recipe (sim_vega.yaml's choices).
+    assert "action prior `constant_velocity`, dx companded below 2.0 m." in card

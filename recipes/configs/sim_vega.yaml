@@ -1,5 +1,5 @@
 # The embedded model (src/vega_hf/assets/vega-sim): a small Vega trained on InstructScene-Sim on a 2-core
-# CPU in about half an hour, after recipes/train_sim.sh has built its tokenizer and VAE.
+# CPU in about 50 minutes, after recipes/train_sim.sh has built its tokenizer and VAE.
 #   bash recipes/train_sim.sh            (tokenizer -> VAE -> this recipe -> export -> evaluate)
 # Departures from the paper recipe, and why:
 # - a small model from scratch (no BAGEL to start from): width 128 (act expert 64), 4 layers, a 2-layer
@@ -12,6 +12,15 @@
 #   the ego speed well enough to plan with (a first run without them was 3 m off after 1 s, where constant
 #   velocity is 0.35 m off, and followed 49 % of the speed instructions), and every speed instruction is
 #   relative to the current speed;
+# - actions as offsets from the ego's last 0.5 s of motion (action_prior: constant_velocity) rather than from
+#   the dataset mean: with mean-centred actions a stopped car's plan sits 1.5 std from the centre and the
+#   small model's plans for "stay stopped" crept forward (27 % right on the test split), and keep-speed plans
+#   left the +-2 m/s band (32 of 116 speed misses); with the prior both are the all-zero plan. Alone it took
+#   keep-speed from 73 to 84 % right but stay-stopped down to 5 % (plans still creep), hence:
+# - dx companded below 2 m per step (action_dx_knee: sqrt(|dx| * 2 m)): a plan counts as stopped only when
+#   every step is under 0.25 m, 0.17 of the linear dx scale, which the small model's plans missed (creeping);
+#   companded, that band is 0.8 of the scale, while a normalised error at speed costs 1.2x as many metres
+#   (stay-stopped 70 % right, instruction following 84.1 % instead of 78.7 %; README, "other runs");
 # - EMA decay 0.998 (averaging horizon ~500 steps): 0.9999 averages over ~10k steps, longer than the whole
 #   run, so the exported EMA would still be mostly the random initialisation;
 # - 8 samples per step on one process (2 packs of 4), not 1 per GPU on 8 GPUs.
@@ -38,6 +47,12 @@ model:
     max_instruction_tokens: 64
     history_actions: interleave
     interleave_length: 4
+    action_prior: constant_velocity
+    action_dx_knee: 2.0
+    # dx in the companded space (knee 2 m): the train split's mean; the scale makes the constant-velocity
+    # residuals (std 0.71 there) 0.81 wide in normalised units, as the residuals of linear dx / 1.48 m are.
+    action_mean: [2.48, 0.0126, 0.0106]
+    action_std: [0.87, 0.0655, 0.0563]
 tokenizer:
   path: outputs/vega-sim/tokenizer
 vae:
