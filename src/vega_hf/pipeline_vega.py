@@ -146,9 +146,9 @@ class VegaPipeline(DiffusionPipeline):
         Returns (evaluator, context table) of :func:`vega_hf.pipeline_prefix.build_prefix`.
         """
         config = self.model.config
-        scenes = []
+        scenes, past_actions = [], request.past_actions  # normalised once for the whole batch
         for b in range(request.batch_size):
-            past = None if request.past_actions is None else request.past_actions[b]
+            past = None if past_actions is None else past_actions[b]
             seqs, truncated = scene_sequences(config, self.tokenizer, latents=latents[b], pixels=pixels[b],
                                               instruction=request.instructions[b], past_actions=past,
                                               future_index=future_index, no_image="no_image" in contexts)

@@ -10,7 +10,8 @@ Conventions:
   * actions are per-step deltas (dx, dy, dtheta), each in the frame of the previous pose
     (:mod:`vega_hf.poses`), normalised as ``(delta - prior) / action_std``; the prior is ``action_mean``
     (the paper) or, with ``action_prior="constant_velocity"``, the last past delta repeated, so that an
-    all-zero plan continues the ego's current speed and yaw rate (a stopped car stays exactly stopped).
+    all-zero plan continues the ego's current speed and yaw rate (a stopped car stays exactly stopped); with
+    ``action_dx_knee`` dx is companded first (:func:`to_action_space`) and mean / std / prior live in that space.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ import torch
 from . import poses as P
 from .configuration_vega import VegaConfig
 from .data.schema import NUM_HISTORY, NUM_POSES
-from .processing_vega import (build_training_sample, pack, past_actions_from_poses, plan_to_actions,
+from .processing_vega import (build_training_sample, normalise, pack, plan_to_actions,
                               preprocess_frames, resize_image, vae_encode)
 
 logger = logging.getLogger(__name__)
@@ -98,7 +98,7 @@ def example_targets(example, config: VegaConfig, window: FrameWindow) -> dict:
     if config.history_actions == "interleave":
         hist = local[list(window.frames)]
         past_deltas = P.poses_to_deltas(hist[1:], start=hist[0])  # raw, the prior of action_prior="constant_velocity"
-        out["past_actions"] = torch.as_tensor(past_actions_from_poses(hist, config), dtype=torch.float32)
+        out["past_actions"] = torch.as_tensor(normalise(past_deltas, config), dtype=torch.float32)
     out["target_actions"] = torch.as_tensor(plan_to_actions(plan, config, past_deltas), dtype=torch.float32)
     return out
 
