@@ -122,25 +122,15 @@ def grid_position_ids(grid: tuple[int, int], side: int) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------------- actions
 
 
-def _where(cond, a, b):
-    return torch.where(cond, a, b) if isinstance(cond, torch.Tensor) else np.where(cond, a, b)
-
-
-def _with_dx(dx, deltas):
-    """(..., 1) dx joined with ``deltas[..., 1:]``."""
-    if isinstance(deltas, torch.Tensor):
-        return torch.cat([dx, deltas[..., 1:]], -1)
-    return np.concatenate([dx, deltas[..., 1:]], axis=-1)
-
-
 def to_action_space(deltas, config: VegaConfig):
     """(..., 3) raw deltas -> the space the mean / std apply in: dx companded when ``config.action_dx_knee``
     is set (``sqrt(|dx| k)`` below the knee k, ``(|dx| + k) / 2`` above: continuous, slope 1/2 at k)."""
     k = config.action_dx_knee
     if k is None:
         return deltas
-    a = abs(deltas[..., :1])
-    return _with_dx(_where(a < k, (a * k) ** 0.5, (a + k) / 2) * ((deltas[..., :1] > 0) * 2.0 - 1.0), deltas)
+    xp, a = P._lib(deltas), abs(deltas[..., :1])
+    dx = xp.where(a < k, (a * k) ** 0.5, (a + k) / 2) * ((deltas[..., :1] > 0) * 2.0 - 1.0)
+    return xp.concatenate([dx, deltas[..., 1:]], axis=-1)
 
 
 def from_action_space(values, config: VegaConfig):
@@ -148,8 +138,9 @@ def from_action_space(values, config: VegaConfig):
     k = config.action_dx_knee
     if k is None:
         return values
-    a = abs(values[..., :1])
-    return _with_dx(_where(a < k, a * a / k, 2 * a - k) * ((values[..., :1] > 0) * 2.0 - 1.0), values)
+    xp, a = P._lib(values), abs(values[..., :1])
+    dx = xp.where(a < k, a * a / k, 2 * a - k) * ((values[..., :1] > 0) * 2.0 - 1.0)
+    return xp.concatenate([dx, values[..., 1:]], axis=-1)
 
 
 def normalise(deltas, config: VegaConfig):
