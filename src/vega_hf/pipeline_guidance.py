@@ -1,4 +1,4 @@
-"""Sampling grid and classifier-free guidance of the Vega pipeline (architecture.md §8).
+"""Sampling grid, classifier-free guidance and the consensus plan choice of the Vega pipeline (architecture.md §8).
 
 Flow convention: t = 1 is noise, x_t = (1 - t) x0 + t eps, the network returns v = eps - x0, and an Euler
 step from t_i to t_{i+1} is x <- x - v (t_i - t_{i+1}).
@@ -22,6 +22,7 @@ A scale of exactly 1 removes its stage (its context is then not evaluated at all
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
 
@@ -75,3 +76,17 @@ def guide_image(v_cond, v_notext=None, v_noimg=None, v_noact=None, text_scale: f
     if v is v_cond:
         return v
     return _renorm(v, v_cond, tuple(range(1, v.ndim)), renorm_min)
+
+
+def medoid_index(plans) -> int:
+    """Consensus choice among N sampled plans (N, T, >=2) poses: the plan whose mean distance over the T
+    waypoints (x, y) to the other plans is smallest (the first on ties; 0 for N = 1).
+
+    It uses nothing but the samples (no map, no ground truth): a plan in the bulk of the sampled distribution
+    is preferred to an outlier draw, a minimum-Bayes-risk choice under the average-displacement loss.
+    """
+    p = torch.as_tensor(np.asarray(plans, dtype=np.float64)[..., :2])
+    if p.ndim != 3 or p.shape[0] < 1:
+        raise ValueError(f"plans: expected (N, T, >=2) poses with N >= 1, got shape {tuple(p.shape)}")
+    dist = torch.linalg.vector_norm(p[:, None] - p[None], dim=-1).mean(-1)  # (N, N) mean waypoint distance
+    return int(torch.argmin(dist.sum(1)))

@@ -225,3 +225,48 @@ def check_request(config: VegaConfig, images, instruction, past_actions, scenes)
     elif not isinstance(scenes, (list, tuple)) or len(scenes) != b:
         raise ValueError(f"scenes: expected a list with one entry per scene ({b})")
     return VegaRequest(frames=frames, instructions=texts, past_deltas=past, scenes=list(scenes), config=config)
+
+
+# The planning settings of a call when neither the call nor the pipeline folder names them: the paper's
+# (architecture.md §8) and one plan per scene. A folder may override any of them (``sampling`` in its
+# model_index.json, e.g. settings tuned for a small model on a validation split); a call overrides both.
+PAPER_SAMPLING = {"num_inference_steps": 20, "timestep_shift": 3.0, "text_guidance_scale": 4.0,
+                  "image_guidance_scale": 2.0, "num_trajectories": 1, "select": None}
+SELECT_NAMES = ("medoid",)  # built-in choices of ``select`` that can be stored in a folder (JSON)
+
+
+def check_num_trajectories(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"num_trajectories: expected an integer >= 1, got {value!r}")
+    return value
+
+
+def check_select(value):
+    if value is not None and not callable(value) and value not in SELECT_NAMES:
+        raise ValueError(f"select: expected a callable select(scene, plans) -> index, one of {list(SELECT_NAMES)} "
+                         f"or None, got {value!r}")
+    return value
+
+
+def check_sampling(sampling) -> dict:
+    """Validate a pipeline's stored planning defaults: a dict over keys of :data:`PAPER_SAMPLING` (None = {})."""
+    if sampling is None:
+        return {}
+    if not isinstance(sampling, dict):
+        raise ValueError(f"sampling: expected a dict of planning defaults, got {type(sampling).__name__}")
+    unknown = sorted(set(sampling) - set(PAPER_SAMPLING))
+    if unknown:
+        raise ValueError(f"sampling: unknown keys {unknown}; expected a subset of {sorted(PAPER_SAMPLING)}")
+    checks = {"num_inference_steps": check_steps, "timestep_shift": check_positive,
+              "text_guidance_scale": check_scale, "image_guidance_scale": check_scale}
+    out = {}
+    for key, value in sampling.items():
+        if key == "num_trajectories":
+            out[key] = check_num_trajectories(value)
+        elif key == "select":
+            if value is not None and value not in SELECT_NAMES:  # a folder can only name a built-in
+                raise ValueError(f"sampling['select']: expected one of {list(SELECT_NAMES)} or None, got {value!r}")
+            out[key] = value
+        else:
+            out[key] = checks[key](f"sampling['{key}']", value)
+    return out

@@ -10,11 +10,15 @@ One call (architecture.md §8), B scenes, N trajectories per scene, T = 8 steps:
      cond / no-text contexts, plus the text-only no-image sequence (:mod:`vega_hf.pipeline_prefix`);
   3. Euler on the shifted grid (t = 1 is noise), each step ONE forward of the B x contexts x N noisy action
      blocks against the cache, nested CFG with per-token renorm (:mod:`vega_hf.pipeline_guidance`);
-  4. best-of-N: ``select(scene, plans) -> index`` per scene (plan 0 without ``select``);
+  4. best-of-N: ``select(scene, plans) -> index`` per scene, or ``select="medoid"`` (the consensus plan,
+     :func:`~vega_hf.pipeline_guidance.medoid_index`); plan 0 without ``select``;
   5. optionally the future image: the chosen clean plan is appended to the cached contexts (one forward), then
      a second Euler loop runs only the image tokens of the cond / no-text / no-image / no-action contexts.
      The release does not document its image CFG; the nesting, the global renorm and the defaults (50 points,
      shift 3, scales 4 / 2 / 2) follow BAGEL's image generation and are this project's choice.
+
+Planning settings a call leaves out come from the folder's ``sampling`` (model_index.json; e.g. settings
+tuned for a small model on a validation split), then from the paper (:data:`~vega_hf.pipeline_inputs.PAPER_SAMPLING`).
 
 Outputs: trajectories (B, N, T, 3) poses (x, y, heading) in the current ego frame (metres, radians);
 actions: the same plans as normalised per-step deltas.
@@ -36,9 +40,9 @@ from diffusers.utils.torch_utils import randn_tensor
 
 from .io_utils import atomic_write_text
 from .modeling_vega import VegaModel
-from .pipeline_guidance import guide_actions, guide_image, make_scheduler
-from .pipeline_inputs import (OUTPUT_TYPES, check_generator, check_noise, check_positive, check_request, check_scale,
-                              check_steps)
+from .pipeline_guidance import guide_actions, guide_image, make_scheduler, medoid_index
+from .pipeline_inputs import (OUTPUT_TYPES, PAPER_SAMPLING, check_generator, check_noise, check_num_trajectories,
+                              check_positive, check_request, check_sampling, check_scale, check_select, check_steps)
 from .pipeline_prefix import CachedEvaluator, build_prefix, scene_sequences
 from .processing_vega import (actions_to_plan, check_tokenizer, clean_action_block, noisy_action_block,
                               noisy_image_block, pack, patchify, preprocess_frames, unpatchify, vae_decode, vae_encode)
@@ -87,9 +91,12 @@ class VegaPipeline(DiffusionPipeline):
     model_cpu_offload_seq = "model->vae"
     _optional_components = []
 
-    def __init__(self, model: VegaModel, vae: AutoencoderKL, scheduler: FlowMatchEulerDiscreteScheduler, tokenizer):
+    def __init__(self, model: VegaModel, vae: AutoencoderKL, scheduler: FlowMatchEulerDiscreteScheduler, tokenizer,
+                 sampling: dict | None = None):
         super().__init__()
         self.register_modules(model=model, vae=vae, scheduler=scheduler, tokenizer=tokenizer)
+        # Planning defaults of this folder (saved in model_index.json): keys of PAPER_SAMPLING.
+        self.register_to_config(sampling=check_sampling(sampling))
         config = model.config
         check_tokenizer(config, tokenizer)
         factor = 2 ** (len(vae.config.block_out_channels) - 1)
@@ -97,6 +104,11 @@ class VegaPipeline(DiffusionPipeline):
             raise ValueError(f"vae: expected {config.latent_channels} latent channels and {config.vae_downsample}x "
                              f"downsampling (model config), got {vae.config.latent_channels} and {factor}x")
         self.image_processor = VaeImageProcessor(vae_scale_factor=factor)
+
+    @property
+    def sampling_defaults(self) -> dict:
+        """The planning settings a call gets when it names none: the folder's ``sampling`` over the paper's."""
+        return {**PAPER_SAMPLING, **(self.config.get("sampling") or {})}
 
     # ------------------------------------------------------------------------------------------- save / load
     def save_pretrained(self, save_directory, **kwargs):
@@ -232,8 +244,9 @@ class VegaPipeline(DiffusionPipeline):
 
     # -------------------------------------------------------------------------------------------------- call
     @torch.no_grad()
-    def __call__(self, images, instruction=None, num_inference_steps: int = 20, timestep_shift: float = 3.0,
-                 text_guidance_scale: float = 4.0, image_guidance_scale: float = 2.0, num_trajectories: int = 1,
+    def __call__(self, images, instruction=None, num_inference_steps: int | None = None,
+                 timestep_shift: float | None = None, text_guidance_scale: float | None = None,
+                 image_guidance_scale: float | None = None, num_trajectories: int | None = None,
                  past_actions=None, generate_future_image: bool = False, generator=None, latents=None,
                  output_type: str = "np", select=None, scenes=None, future_image_latents=None,
                  future_num_inference_steps: int = 50, future_timestep_shift: float = 3.0,
@@ -251,8 +264,11 @@ class VegaPipeline(DiffusionPipeline):
                 Longer than ``config.max_instruction_tokens`` tokens: truncated, with a warning.
             num_inference_steps / timestep_shift: points of the shifted action grid (>= 2; N - 1 model
                 evaluations) and its shift s > 0 (20 and 3 in the paper).
-            text_guidance_scale / image_guidance_scale: nested action CFG (>= 1; 1 switches a stage off).
-            num_trajectories: N plans per scene from independent noise, sharing one prefix.
+            text_guidance_scale / image_guidance_scale: nested action CFG (>= 1; 1 switches a stage off; 4 and
+                2 in the paper).
+            num_trajectories: N plans per scene from independent noise, sharing one prefix (1).
+                These five and ``select``, when None, take the folder's ``sampling`` value, else the paper's
+                (:attr:`sampling_defaults`).
             past_actions: with ``config.history_actions="interleave"``: raw past deltas (B, K-1, 3) (or
                 (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose.
             generate_future_image: also generate the world-model frame after the chosen plan.
@@ -261,7 +277,8 @@ class VegaPipeline(DiffusionPipeline):
             latents: initial action noise (B, N, T, A) (or (B * N, T, A)), t = 1.
             output_type: "np", "pt", "pil" (images as PIL) or "latent" (future image as model latents).
             select: ``select(scene, plans) -> int`` per scene; ``plans`` (N, T, 3) numpy poses; ``scene`` is
-                ``scenes[b]`` or {"index", "instruction", "images"}.
+                ``scenes[b]`` or {"index", "instruction", "images"}. Or "medoid": the plan closest on average
+                to the other N - 1 (:func:`~vega_hf.pipeline_guidance.medoid_index`).
             scenes: optional per-scene objects handed to ``select`` (e.g. a SceneGeometry for a scorer).
             future_image_latents: initial future-image noise (B, C, h, w) at the history latent size.
             future_num_inference_steps / future_timestep_shift: the image grid (50 points, shift 3).
@@ -273,17 +290,16 @@ class VegaPipeline(DiffusionPipeline):
                 benchmarks only).
             return_dict: False returns (trajectories, actions, selected_index, future_images).
         """
-        config = self.model.config
-        num_inference_steps = check_steps("num_inference_steps", num_inference_steps)
-        timestep_shift = check_positive("timestep_shift", timestep_shift)
-        s_text = check_scale("text_guidance_scale", text_guidance_scale)
-        s_img = check_scale("image_guidance_scale", image_guidance_scale)
-        if isinstance(num_trajectories, bool) or not isinstance(num_trajectories, int) or num_trajectories < 1:
-            raise ValueError(f"num_trajectories: expected an integer >= 1, got {num_trajectories!r}")
+        config, defaults = self.model.config, self.sampling_defaults
+        pick = lambda value, key: defaults[key] if value is None else value  # noqa: E731
+        num_inference_steps = check_steps("num_inference_steps", pick(num_inference_steps, "num_inference_steps"))
+        timestep_shift = check_positive("timestep_shift", pick(timestep_shift, "timestep_shift"))
+        s_text = check_scale("text_guidance_scale", pick(text_guidance_scale, "text_guidance_scale"))
+        s_img = check_scale("image_guidance_scale", pick(image_guidance_scale, "image_guidance_scale"))
+        num_trajectories = check_num_trajectories(pick(num_trajectories, "num_trajectories"))
+        select = check_select(pick(select, "select"))
         if output_type not in OUTPUT_TYPES:
             raise ValueError(f"output_type: expected one of {list(OUTPUT_TYPES)}, got {output_type!r}")
-        if select is not None and not callable(select):
-            raise ValueError("select: expected a callable select(scene, plans) -> index, or None")
         if generate_future_image:
             if config.world_model == "none":
                 raise ValueError("generate_future_image: this model has no world model (config.world_model='none')")
@@ -319,7 +335,9 @@ class VegaPipeline(DiffusionPipeline):
 
         # 4. Best-of-N.
         selected = torch.zeros(b, dtype=torch.long)
-        if select is not None:
+        if select == "medoid":
+            selected = torch.tensor([medoid_index(trajectories[i]) for i in range(b)], dtype=torch.long)
+        elif select is not None:
             for i in range(b):
                 scene = request.scenes[i] if request.scenes[i] is not None else {
                     "index": i, "instruction": request.instructions[i] or config.default_instruction,
