@@ -196,3 +196,32 @@ def test_pipeline_planner_gives_interleaved_models_their_past_actions(examples):
     assert example_past_actions(ex).shape == (3, 3)
     assert pipeline_past_actions(SimpleNamespace(model=SimpleNamespace(
         config=SimpleNamespace(history_actions="none"))), [ex]) is None
+
+
+def test_cli_takes_the_pipeline_folders_planning_settings(tmp_path, data_path):
+    import torch
+
+    from vega_hf.cli import main
+    from vega_hf.pipeline_cli import random_tiny_pipeline
+    from vega_hf.pipeline_guidance import medoid_index
+    from vega_hf.pipeline_vega import VegaPipeline
+
+    tiny = random_tiny_pipeline()
+    sampling = {"num_trajectories": 3, "select": "medoid", "num_inference_steps": 3}
+    VegaPipeline(**tiny.components, sampling=sampling).save_pretrained(tmp_path / "pipe")
+    args = ["evaluate", "--pipeline", str(tmp_path / "pipe"), "--dataset", data_path, "--split", "train",
+            "--max-examples", "2", "--baselines", "", "--no-progress", "--device", "cpu"]
+    assert main(args + ["--output", str(tmp_path / "own")]) == 0
+    own = json.loads((tmp_path / "own" / "summary.json").read_text())
+    assert own["meta"]["num_trajectories"] == own["methods"]["vega"]["num_trajectories"] == 3
+    assert own["meta"]["sampling"]["select"] == "medoid" and own["methods"]["vega"]["selection"] == "planner"
+    # The chosen index is the medoid of the 3 plans the pipeline gives for the same call (seed 0, batch of 2).
+    rows = list(csv.DictReader(open(tmp_path / "own" / "per_example.csv")))
+    ds = cli.load_examples(data_path, "train", None, 2)
+    ex = [ds[i] for i in range(2)]
+    tiny.set_progress_bar_config(disable=True)
+    out = tiny([list(e["history_images"]) for e in ex], [e["instruction"] for e in ex], num_trajectories=3,
+               num_inference_steps=3, generator=torch.Generator().manual_seed(0))
+    assert [int(r["selected_index"]) for r in rows] == [medoid_index(t) for t in out.trajectories]
+    assert main(args + ["--num-trajectories", "1", "--output", str(tmp_path / "one")]) == 0  # the flag wins
+    assert json.loads((tmp_path / "one" / "summary.json").read_text())["methods"]["vega"]["num_trajectories"] == 1

@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-seed", type=int, default=None, help="first test seed to look at (default: the "
                         "sim's test split start)")
     parser.add_argument("--instructions", type=int, default=4, help="instructions per scene (default 4)")
-    parser.add_argument("--steps", type=int, default=20, help="action denoising grid points (default 20)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="action denoising grid points (default: the pipeline's setting, else 20)")
     parser.add_argument("--image-steps", type=int, default=25, help="future-image grid points (default 25)")
     parser.add_argument("--no-future-image", action="store_true", help="skip the generated future images")
     parser.add_argument("--seed", type=int, default=0, help="noise seed")
@@ -71,7 +72,10 @@ def scene_requests(scene, max_instructions: int) -> list[dict]:
 
 
 def plan_scene(pipe, scene, requests, args):
-    """One batched pipeline call for every instruction of a scene -> (plans (R, 8, 3), future images or None)."""
+    """One batched pipeline call for every instruction of a scene -> (plans (R, 8, 3), future images or None).
+
+    Sampling settings are the pipeline's own (``sampling_defaults``); with N plans per instruction the plan
+    shown is the one the pipeline chose (``selected_index``), the one its future image follows."""
     import torch
 
     from .eval.baselines import pipeline_past_actions
@@ -82,7 +86,8 @@ def plan_scene(pipe, scene, requests, args):
                future_num_inference_steps=args.image_steps, past_actions=pipeline_past_actions(pipe, requests),
                generator=torch.Generator().manual_seed(args.seed),
                output_type="pil")
-    return np.asarray(out.trajectories)[:, 0], out.future_images
+    traj = np.asarray(out.trajectories)
+    return traj[np.arange(len(traj)), np.asarray(out.selected_index)], out.future_images
 
 
 def describe(labels: dict) -> str:

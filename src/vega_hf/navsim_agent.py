@@ -101,7 +101,8 @@ class VegaAgent(AbstractAgent):
         requires_scene: ask the devkit for the ``Scene`` (needed to look up instructions by token).
         annotations: JSONL / ``.pkl`` annotation file or JSON {token: text}; None -> default instruction.
         instruction_source: which instruction of an annotation record to use ("vlm", "rule_based", ...).
-        num_trajectories: plans sampled per scene; the pipeline's ``select`` picks one (default: the first).
+        num_trajectories: plans sampled per scene (default: the pipeline's setting); the pipeline's ``select``
+            picks one (plan 0 without one).
         device, torch_dtype: where and in which dtype the pipeline runs.
         seed: generator seed (the same scene gets the same plan).
         pipeline_kwargs: passed to every pipeline call (e.g. guidance scales, num_inference_steps).
@@ -109,14 +110,14 @@ class VegaAgent(AbstractAgent):
     """
 
     def __init__(self, pipeline_path: str | None = None, trajectory_sampling=None, requires_scene: bool = False,
-                 annotations: str | None = None, instruction_source: str = "vlm", num_trajectories: int = 1,
+                 annotations: str | None = None, instruction_source: str = "vlm", num_trajectories: int | None = None,
                  device: str | None = None, torch_dtype: str = "bfloat16", seed: int = 0,
                  pipeline_kwargs: dict | None = None, pipeline=None):
         if not HAVE_NAVSIM:
             raise ImportError(NAVSIM_MISSING)
         if pipeline_path is None and pipeline is None:
             raise ValueError("pipeline_path: expected a VegaPipeline folder (or pass pipeline=)")
-        if int(num_trajectories) < 1:
+        if num_trajectories is not None and int(num_trajectories) < 1:
             raise ValueError(f"num_trajectories: expected >= 1, got {num_trajectories}")
         if trajectory_sampling is None and TrajectorySampling is not None:
             trajectory_sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
@@ -129,7 +130,7 @@ class VegaAgent(AbstractAgent):
         self.pipeline_path = pipeline_path
         self.annotations_path = annotations
         self.instruction_source = instruction_source
-        self.num_trajectories = int(num_trajectories)
+        self.num_trajectories = None if num_trajectories is None else int(num_trajectories)
         self.device_name = device
         self.torch_dtype = torch_dtype
         self.seed = int(seed)

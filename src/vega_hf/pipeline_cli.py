@@ -34,8 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--past-actions", nargs=9, type=float, metavar="D",
                         help="3 past deltas 'dx dy dtheta' x 3 (m, m, rad per 0.5 s; models with interleaved "
                              "past actions)")
-    parser.add_argument("--num-trajectories", type=int, default=1, help="plans to sample (all are printed)")
-    parser.add_argument("--steps", type=int, default=20, help="points of the action grid")
+    parser.add_argument("--num-trajectories", type=int, default=None,
+                        help="plans to sample, all printed (default: the pipeline's setting, else 1)")
+    parser.add_argument("--steps", type=int, default=None, help="points of the action grid (default: the "
+                        "pipeline's setting, else 20)")
     parser.add_argument("--seed", type=int, default=0, help="noise seed")
     parser.add_argument("--source", choices=("auto", "sim", "synthetic"), default="auto",
                         help="--random-tiny without --images: frames from the sim (auto: when importable)")
@@ -154,8 +156,10 @@ def main(args) -> int:
     print(f"Planned {where} with instruction: {args.instruction or config.default_instruction!r}")
     if args.random_tiny:
         print(RANDOM_WEIGHTS_NOTE)
+    chosen = int(out.selected_index[0])
     for n, poses in enumerate(out.trajectories[0]):
-        print(_format_plan(poses, f"trajectory {n} (ego frame at t0):"))
+        mark = " (the pipeline's choice)" if len(out.trajectories[0]) > 1 and n == chosen else ""
+        print(_format_plan(poses, f"trajectory {n}{mark} (ego frame at t0):"))
     if scene is not None:
         print(_format_plan(scene.default_future[:config.action_horizon],
                            f"sim expert future for its default intent ({scene.default_intent}), for comparison:"))
@@ -165,7 +169,7 @@ def main(args) -> int:
     if args.output:
         record = {"instruction": args.instruction or config.default_instruction,
                   "random_weights": bool(args.random_tiny), "trajectories": out.trajectories[0].tolist(),
-                  "actions": out.actions[0].tolist()}
+                  "actions": out.actions[0].tolist(), "selected_index": chosen}
         _write_json(args.output, record)
         print(f"wrote {args.output}")
     return 0

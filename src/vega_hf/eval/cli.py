@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--sim-config", default="small", help="InstructScene-Sim builder config for --dataset sim")
     parser.add_argument("--max-examples", type=int, default=None)
-    parser.add_argument("--num-trajectories", type=int, default=1, help="plans sampled per example (N)")
+    parser.add_argument("--num-trajectories", type=int, default=None,
+                        help="plans sampled per example (N; default: the pipeline's own setting, else 1)")
     parser.add_argument("--select", choices=SELECTIONS, default="first",
                         help="'first': the pipeline's choice or plan 0; 'pdm': best of N by the PDM scorer")
     parser.add_argument("--select-metric", choices=METRIC_COLUMNS, default="pdms")
@@ -110,9 +111,11 @@ def _load_pipeline(path: str, device: str | None, dtype: str):
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    if args.num_trajectories < 1:
+    if args.num_trajectories is not None and args.num_trajectories < 1:
         raise ValueError(f"--num-trajectories: expected >= 1, got {args.num_trajectories}")
     pipe = _load_pipeline(args.pipeline, args.device, args.dtype) if args.pipeline else None
+    if args.num_trajectories is None:  # the folder's planning setting (e.g. N plans and a consensus choice)
+        args.num_trajectories = pipe.sampling_defaults["num_trajectories"] if pipe is not None else 1
     if pipe is not None and args.no_progress:
         pipe.set_progress_bar_config(disable=True)  # the per-call denoising bars too
     methods = build_methods(args, pipe)
@@ -125,7 +128,9 @@ def main(args) -> int:
     result = evaluate(examples, methods, config)
     meta = {"dataset": args.dataset, "split": args.split, "sim_config": args.sim_config if args.dataset == "sim"
             else None, "pipeline": args.pipeline, "examples": len(examples), "num_trajectories":
-            args.num_trajectories, "select": args.select, "seconds": round(time.perf_counter() - start, 1)}
+            args.num_trajectories, "select": args.select, "sampling": None if pipe is None else
+            {**pipe.sampling_defaults, "num_trajectories": args.num_trajectories},
+            "seconds": round(time.perf_counter() - start, 1)}
     paths = write_results(args.output, result.rows, result.summary, meta)
     print(summary_to_markdown(result.summary, meta))
     print(f"wrote {paths['csv']}, {paths['json']}, {paths['markdown']}")
