@@ -251,7 +251,8 @@ def test_export_writes_an_ema_pipeline_with_card(data_path, tmp_path):
     from vega_hf.pipeline_vega import VegaPipeline
 
     cfg = tiny_cfg(data_path, tmp_path / "run", steps=2, extra=["export.enabled=true", "ema.decay=0.5",
-                                                                 f"export.model_card={tmp_path / 'card.md'}"])
+                                                                 f"export.model_card={tmp_path / 'card.md'}",
+                                                                 "export.sampling={num_trajectories: 2, select: medoid}"])
     trainer = Trainer(cfg)
     result = trainer.run()
     pipe = VegaPipeline.from_pretrained(result.export_dir)
@@ -265,10 +266,12 @@ def test_export_writes_an_ema_pipeline_with_card(data_path, tmp_path):
     card = (tmp_path / "card.md").read_text()
     assert "2 optimiser steps" in card and "Not evaluated yet" in card
     assert "history actions `none`, action prior `mean`." in card and info["model"]["action_dx_knee"] is None
+    assert info["sampling"]["num_trajectories"] == 2 and info["sampling"]["text_guidance_scale"] == 4.0
+    assert "Planning defaults of the folder: `num_trajectories` 2, `select` medoid (the rest as in the paper)." in card
     rows = synthetic_rows(1, seed=5)
     out = pipe(images=list(rows[0]["history_images"]), instruction="Turn left.", num_inference_steps=3,
                generator=torch.Generator().manual_seed(0))
-    assert np.asarray(out.trajectories).shape == (1, 1, 8, 3)
+    assert np.asarray(out.trajectories).shape == (1, 2, 8, 3)  # the exported folder plans 2 per scene
 
 
 def test_model_card_includes_evaluation_tables(tmp_path):
@@ -295,3 +298,4 @@ def test_model_card_includes_evaluation_tables(tmp_path):
     assert "### sim test" in card and "| expert |" in card and "loss 0.5000" in card and "lr 0.001" in card
     # A run_info without the action-space fields takes them from the recipe (sim_vega.yaml's choices).
     assert "action prior `constant_velocity`, dx companded below 2.0 m." in card
+    assert "`text_guidance_scale` 2.0, `num_trajectories` 9, `select` medoid (the rest as in the paper)" in card

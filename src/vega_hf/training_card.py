@@ -25,7 +25,7 @@ tags: [driving, planning, instruction-following, world-model, vega]
 - Inputs: 4 front-camera frames (VAE {vae_image} px, ViT {vit_image} px long side) and an instruction; output: an
   8-step plan (0.5 s steps, 4 s) and optionally the predicted front image at the end of the plan.
 - Tokenizer: byte-level BPE, {vocab_size} tokens. VAE: diffusers `AutoencoderKL` (frozen during training).
-- Load: `VegaPipeline.from_pretrained(folder)`.
+- Load: `VegaPipeline.from_pretrained(folder)`. Planning defaults of the folder: {sampling}.
 
 ## Training
 - Recipe: `{recipe}`; data: {data}.
@@ -75,6 +75,17 @@ def _model_field(info, name: str, default):
     return recipe_model.get(name, default)
 
 
+def _sampling(info) -> str:
+    """The folder's planning settings where they differ from the paper's (run_info files written before they
+    were stored: the recipe's)."""
+    from .pipeline_inputs import PAPER_SAMPLING
+
+    recipe = ((info.get("config") or {}).get("export") or {}).get("sampling") or {}
+    stored = info.get("sampling") or {**PAPER_SAMPLING, **recipe}
+    own = [f"`{k}` {v}" for k, v in stored.items() if PAPER_SAMPLING.get(k) != v]
+    return ", ".join(own) + " (the rest as in the paper)" if own else "the paper's"
+
+
 def _action_space(info) -> str:
     knee = _model_field(info, "action_dx_knee", None)
     return f"`{_model_field(info, 'action_prior', 'mean')}`" + ("" if knee is None else f", dx companded below {knee} m")
@@ -101,7 +112,7 @@ def render_model_card(info: dict, evaluations: dict | None = None, description: 
         schedule=c["schedule"]["name"], warmup=c["schedule"]["warmup_steps"],
         ema=c["ema"]["decay"] if c["ema"]["enabled"] else "(off)", device=h["device"], procs=h["num_processes"],
         dist=h["distributed_type"], mp=h["mixed_precision"], losses=losses, notes=notes,
-        evaluation=evaluation_markdown(evaluations),
+        evaluation=evaluation_markdown(evaluations), sampling=_sampling(info),
     )
 
 

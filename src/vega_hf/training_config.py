@@ -217,6 +217,17 @@ class ExportSection:
     scheduler_shift: float = 3.0  # the pipeline's action grid shift (architecture.md §8)
     name: str = "vega"
     notes: str = ""  # free text for the model card (e.g. why the recipe departs from the paper)
+    # Planning defaults stored in the pipeline folder (model_index.json "sampling"; keys of
+    # pipeline_inputs.PAPER_SAMPLING); empty = the paper's settings.
+    sampling: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        from .pipeline_inputs import check_sampling
+
+        try:
+            self.sampling = check_sampling(self.sampling)
+        except ValueError as err:
+            raise ValueError(f"export.{err}") from None
 
 
 SECTIONS = {

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from .pipeline_inputs import PAPER_SAMPLING
 from .training import write_json_atomic
 from .training_card import render_model_card
 
@@ -97,7 +98,7 @@ def export_run(trainer, result) -> str | None:
         model.eval()
         scheduler = FlowMatchEulerDiscreteScheduler(shift=cfg.export.scheduler_shift)
         pipe = VegaPipeline(model=model, vae=copy.deepcopy(trainer.vae).cpu(), scheduler=scheduler,
-                            tokenizer=trainer.tokenizer)
+                            tokenizer=trainer.tokenizer, sampling=cfg.export.sampling)
         pipe.save_pretrained(str(tmp))
         info = run_info(trainer, result)
         write_json_atomic(tmp / "run_info.json", info)
@@ -139,5 +140,6 @@ def run_info(trainer, result) -> dict:
                      "global_batch": cfg.training.batch_size * trainer.acc.num_processes,
                      "seconds": round(result.seconds, 1), "final_log": last, "mean_last_10": mean_tail},
         "hardware": hardware_summary(trainer.acc),
+        "sampling": {**PAPER_SAMPLING, **cfg.export.sampling},
         "notes": cfg.export.notes,
     }
