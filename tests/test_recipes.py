@@ -147,3 +147,34 @@ def test_sigkill_and_restart_equals_uninterrupted_run(data_path, tmp_path):
     a = load_file(tmp_path / "full" / "checkpoints" / "step_00000012" / "model.safetensors")
     b = load_file(tmp_path / "killed" / "checkpoints" / "step_00000012" / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path):
+    import datasets
+    import importlib.util
+
+    from vega_hf.eval.baselines import PipelinePlanner
+    from vega_hf.eval.runner import EvalConfig, Method, evaluate
+    from vega_hf.pipeline_cli import random_tiny_pipeline
+    from vega_hf.pipeline_vega import VegaPipeline
+
+    spec = importlib.util.spec_from_file_location("tune_sampling", ROOT / "recipes" / "tune_sampling.py")
+    tune = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tune)
+    random_tiny_pipeline().save_pretrained(tmp_path / "pipe")
+    grid = [{"num_inference_steps": 3}, {"num_inference_steps": 3, "num_trajectories": 3, "select": "medoid"}]
+    (tmp_path / "grid.json").write_text(json.dumps(grid))
+    assert tune.main(["--pipeline", str(tmp_path / "pipe"), "--out", str(tmp_path / "out"), "--sim-config", "tiny",
+                      "--scenes", "1", "--grid", str(tmp_path / "grid.json")]) == 0
+    out = json.loads((tmp_path / "out" / "results.json").read_text())
+    val = datasets.load_from_disk(str(tmp_path / "out" / "validation"))
+    assert {s.split("-")[1] for s in val["scene_id"]} == {str(tune.VALIDATION_SEED_START)}  # not a train/test seed
+    pipe = VegaPipeline.from_pretrained(tmp_path / "pipe")
+    pipe.set_progress_bar_config(disable=True)
+    for settings, got in zip(grid, out["results"]):
+        kw = dict(settings)
+        n = kw.pop("num_trajectories", 1)
+        direct = evaluate(val, [Method("vega", PipelinePlanner(pipe, seed=0, **kw), "given", n, "x")],
+                          EvalConfig(progress=False)).summary["vega"]
+        assert got["settings"] == settings
+        assert got["followed"] == direct["instruction"]["followed"] and got["pdms"] == direct["pdm"]["pdms"]
