@@ -85,3 +85,8 @@ export:
   notes: >-
     Small model trained from scratch on InstructScene-Sim for the demo; the recipe departs from the paper's
     optimiser settings (see recipes/configs/sim_vega.yaml).
+  # Planning defaults stored in the pipeline folder (model_index.json "sampling"), chosen with
+  # recipes/tune_sampling.py on 300 validation scenes (seeds 20,000,000+, disjoint from train and test), not
+  # on the test split: 9 plans per scene and the consensus (medoid) plan, text guidance 2 instead of the
+  # paper's 4 (validation: 86.6 % followed, against 83.6 % with the paper's settings; README, "Planning settings").
+  sampling: {num_trajectories: 9, select: medoid, text_guidance_scale: 2.0}
