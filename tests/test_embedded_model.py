@@ -26,6 +26,7 @@ def test_embedded_folder_is_complete_and_loads_without_missing_keys():
     # The recipe's choices (recipes/configs/sim_vega.yaml).
     assert model.config.history_actions == "interleave" and model.config.action_prior == "constant_velocity"
     assert model.config.action_dx_knee == 2.0
+    assert index["sampling"] == {"num_trajectories": 9, "select": "medoid", "text_guidance_scale": 2.0}
     assert all(p.suffix != ".bin" for p in ASSET.rglob("*"))  # weights only as safetensors
 
 
@@ -43,5 +44,7 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
         rows += demo.score_requests(scene, requests, plans)
     follows = np.mean([r["follows"] for r in rows])
     pdms = np.mean([r["pdms"] for r in rows])
-    # Measured when the asset was committed: 23 of 24 plans follow (0.96), mean PDMS 0.92.
+    # Measured with the folder's planning defaults (9 plans, medoid, text guidance 2): 20 of 24 plans follow
+    # (0.83; these scenes' intents are mostly lane changes and stops, the hardest), mean PDMS 0.97. With the
+    # paper's settings (one plan, guidance 4) it was 23 of 24 and 0.92.
     assert len(rows) == 24 and follows >= 0.8 and pdms >= 0.85, (follows, pdms, rows)

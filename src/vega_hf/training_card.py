@@ -46,7 +46,9 @@ tags: [driving, planning, instruction-following, world-model, vega]
   (all three for a rule-based sentence, the intent's axes for a sim phrase); default-instruction examples
   ask for nothing and are not counted. "All axes" also scores what no instruction asked (e.g. how fast
   the default driver goes), over every example.
-- Best-of-N rows, where present, select with the PDM scorer, which reads the ground-truth scene (an oracle).
+- Rows with selection `pdm`, where present, pick the best of N with the PDM scorer, which reads the
+  ground-truth scene (an oracle). Rows with selection `planner (N=...)` take the pipeline's own choice
+  (e.g. the medoid of the N plans), which uses no ground truth.
 """
 
 
