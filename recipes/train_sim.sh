@@ -5,7 +5,8 @@
 #   3. a small AutoencoderKL on its frames (recipes/train_vae.py)
 #   4. a small Vega on it (recipes/finetune.py --config recipes/configs/sim_vega.yaml), exported as the EMA
 #      pipeline into src/vega_hf/assets/vega-sim
-#   5. `vega-hf evaluate` on the held-out test split, then the model card (model_cards/vega-sim.md)
+#   5. `vega-hf evaluate` on the held-out test split, then the model card (model_cards/vega-sim.md); both
+#      plan with the recipe's export.sampling (chosen on validation seeds by recipes/tune_sampling.py)
 #   bash recipes/train_sim.sh [--with-ablation]   # also the no-world-model ablation, same budget, trained alongside
 # The sim dataset is built once and saved to $OUT/sim: every later step reads that snapshot, so a change of
 # the sim code during a run cannot mix two versions of the data. The dataset, tokenizer and VAE are reused

@@ -47,6 +47,7 @@ class FakePipe:
 
     def __call__(self, images, instruction, num_trajectories, generator, **kwargs):
         self.calls.append({"images": images, "instruction": instruction, "n": num_trajectories, **kwargs})
+        num_trajectories = 1 if num_trajectories is None else num_trajectories  # None: the folder's default
         speed = 2.0 if "stop" in instruction[0].lower() else 8.0
         t = np.arange(1, 9) * 0.5
         plan = np.stack([speed * t, np.zeros(8), np.zeros(8)], -1)
@@ -117,6 +118,7 @@ def test_past_actions_passed_when_the_model_interleaves_them(devkit):
     agent = devkit.module.VegaAgent(pipeline=pipe)
     agent.compute_trajectory(agent_input(devkit.dc))
     np.testing.assert_allclose(pipe.calls[0]["past_actions"], [[[5.0, 0, 0]] * 3])
+    assert pipe.calls[0]["n"] is None  # no num_trajectories given: the pipeline folder's own setting applies
 
 
 def test_bad_inputs(devkit):
