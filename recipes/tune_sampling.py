@@ -4,8 +4,8 @@
 
 The validation scenes are sim seeds 20,000,000 + i (``--scenes`` of them, default 300). That range is disjoint
 from the train seeds (0 + i) and the test seeds (10,000,000 + i), so the numbers here say nothing about test.
-Each grid point (a dict of VegaPipeline call settings, see ``GRID`` or ``--grid FILE.json``) is scored with
-the runner behind ``vega-hf evaluate``, with the same metrics and the same seed for every point. The table is
+Each grid point (a dict of VegaPipeline call settings over the paper's, see ``GRID`` or ``--grid FILE.json``)
+is scored with the runner behind ``vega-hf evaluate``, with the same metrics and the same seed for every point. The table is
 printed sorted by instruction following and written to ``results.json``. The pipeline itself is left as it
 is: put the chosen settings into the recipe's ``export.sampling``, which is stored in the folder's
 model_index.json at export.
@@ -20,6 +20,8 @@ import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from vega_hf.pipeline_inputs import PAPER_SAMPLING
 
 VALIDATION_SEED_START = 20_000_000
 # The paper's settings first; then the guidance scales, the grid, and N plans with the consensus (medoid) choice.
@@ -56,8 +58,16 @@ def validation_split(scenes: int, out: Path, sim_config: str, num_proc: int):
     return datasets.load_from_disk(str(out))
 
 
+def first_plan(scene, plans) -> int:
+    """``select`` that keeps plan 0 (N plans and no choice), whatever the folder's own ``select``."""
+    return 0
+
+
 def score(job: tuple) -> dict:
-    """One grid point -> {"settings", "followed", "all", "speed", "turn", "lane_change", "pdms", "l2_4s"}."""
+    """One grid point -> {"settings", "followed", "all", "speed", "turn", "lane_change", "pdms", "l2_4s"}.
+
+    The point's settings are applied over the paper's (PAPER_SAMPLING), never over the folder's own defaults,
+    so a row means the same whichever folder is tuned."""
     pipeline, data, settings, seed, threads = job
     import torch
 
@@ -70,8 +80,9 @@ def score(job: tuple) -> dict:
 
     pipe = VegaPipeline.from_pretrained(pipeline)
     pipe.set_progress_bar_config(disable=True)
-    kwargs = dict(settings)
-    n = kwargs.pop("num_trajectories", pipe.sampling_defaults["num_trajectories"])
+    kwargs = {**PAPER_SAMPLING, **settings}
+    n = kwargs.pop("num_trajectories")
+    kwargs["select"] = kwargs["select"] or first_plan  # None would mean "the folder's select"
     method = Method("vega", PipelinePlanner(pipe, seed=seed, **kwargs), "given", n, "validation")
     summary = evaluate(datasets.load_from_disk(data), [method], EvalConfig(progress=False)).summary["vega"]
     ins = summary["instruction"]

@@ -161,7 +161,10 @@ def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path):
     spec = importlib.util.spec_from_file_location("tune_sampling", ROOT / "recipes" / "tune_sampling.py")
     tune = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tune)
-    random_tiny_pipeline().save_pretrained(tmp_path / "pipe")
+    # A folder with planning defaults of its own: the grid points must still be read over the paper's settings.
+    tiny = random_tiny_pipeline()
+    VegaPipeline(**tiny.components, sampling={"num_trajectories": 2, "select": "medoid", "text_guidance_scale": 2.0,
+                                              "num_inference_steps": 2}).save_pretrained(tmp_path / "pipe")
     grid = [{"num_inference_steps": 3}, {"num_inference_steps": 3, "num_trajectories": 3, "select": "medoid"}]
     (tmp_path / "grid.json").write_text(json.dumps(grid))
     assert tune.main(["--pipeline", str(tmp_path / "pipe"), "--out", str(tmp_path / "out"), "--sim-config", "tiny",
@@ -172,7 +175,7 @@ def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path):
     pipe = VegaPipeline.from_pretrained(tmp_path / "pipe")
     pipe.set_progress_bar_config(disable=True)
     for settings, got in zip(grid, out["results"]):
-        kw = dict(settings)
+        kw = {"text_guidance_scale": 4.0, "select": lambda scene, plans: 0, **settings}  # the paper's, plan 0
         n = kw.pop("num_trajectories", 1)
         direct = evaluate(val, [Method("vega", PipelinePlanner(pipe, seed=0, **kw), "given", n, "x")],
                           EvalConfig(progress=False)).summary["vega"]
