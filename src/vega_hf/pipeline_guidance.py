@@ -85,8 +85,8 @@ def medoid_index(plans) -> int:
     It uses nothing but the samples (no map, no ground truth): a plan in the bulk of the sampled distribution
     is preferred to an outlier draw, a minimum-Bayes-risk choice under the average-displacement loss.
     """
-    p = torch.as_tensor(np.asarray(plans, dtype=np.float64)[..., :2])
-    if p.ndim != 3 or p.shape[0] < 1:
-        raise ValueError(f"plans: expected (N, T, >=2) poses with N >= 1, got shape {tuple(p.shape)}")
-    dist = torch.linalg.vector_norm(p[:, None] - p[None], dim=-1).mean(-1)  # (N, N) mean waypoint distance
-    return int(torch.argmin(dist.sum(1)))
+    p = np.asarray(plans, dtype=np.float64)
+    if p.ndim != 3 or p.shape[0] < 1 or p.shape[-1] < 2:
+        raise ValueError(f"plans: expected (N, T, >=2) poses with N >= 1, got shape {p.shape}")
+    dist = np.linalg.norm(p[:, None, :, :2] - p[None, :, :, :2], axis=-1).mean(-1)  # (N, N) mean waypoint distance
+    return int(np.argmin(dist.sum(1)))

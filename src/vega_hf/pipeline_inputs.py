@@ -235,9 +235,9 @@ PAPER_SAMPLING = {"num_inference_steps": 20, "timestep_shift": 3.0, "text_guidan
 SELECT_NAMES = ("medoid",)  # built-in choices of ``select`` that can be stored in a folder (JSON)
 
 
-def check_num_trajectories(value) -> int:
+def check_num_trajectories(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"num_trajectories: expected an integer >= 1, got {value!r}")
+        raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
     return value
 
 
@@ -258,15 +258,9 @@ def check_sampling(sampling) -> dict:
     if unknown:
         raise ValueError(f"sampling: unknown keys {unknown}; expected a subset of {sorted(PAPER_SAMPLING)}")
     checks = {"num_inference_steps": check_steps, "timestep_shift": check_positive,
-              "text_guidance_scale": check_scale, "image_guidance_scale": check_scale}
-    out = {}
-    for key, value in sampling.items():
-        if key == "num_trajectories":
-            out[key] = check_num_trajectories(value)
-        elif key == "select":
-            if value is not None and value not in SELECT_NAMES:  # a folder can only name a built-in
-                raise ValueError(f"sampling['select']: expected one of {list(SELECT_NAMES)} or None, got {value!r}")
-            out[key] = value
-        else:
-            out[key] = checks[key](f"sampling['{key}']", value)
-    return out
+              "text_guidance_scale": check_scale, "image_guidance_scale": check_scale,
+              "num_trajectories": check_num_trajectories}
+    if sampling.get("select") not in (None, *SELECT_NAMES):  # a folder (JSON) can only name a built-in
+        raise ValueError(f"sampling['select']: expected one of {list(SELECT_NAMES)} or None, "
+                         f"got {sampling['select']!r}")
+    return {k: v if k == "select" else checks[k](f"sampling['{k}']", v) for k, v in sampling.items()}

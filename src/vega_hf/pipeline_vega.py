@@ -296,7 +296,7 @@ class VegaPipeline(DiffusionPipeline):
         timestep_shift = check_positive("timestep_shift", pick(timestep_shift, "timestep_shift"))
         s_text = check_scale("text_guidance_scale", pick(text_guidance_scale, "text_guidance_scale"))
         s_img = check_scale("image_guidance_scale", pick(image_guidance_scale, "image_guidance_scale"))
-        num_trajectories = check_num_trajectories(pick(num_trajectories, "num_trajectories"))
+        num_trajectories = check_num_trajectories("num_trajectories", pick(num_trajectories, "num_trajectories"))
         select = check_select(pick(select, "select"))
         if output_type not in OUTPUT_TYPES:
             raise ValueError(f"output_type: expected one of {list(OUTPUT_TYPES)}, got {output_type!r}")
