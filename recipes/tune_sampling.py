@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from vega_hf.io_utils import atomic_write_text
 from vega_hf.pipeline_inputs import PAPER_SAMPLING
 
 VALIDATION_SEED_START = 20_000_000
@@ -53,8 +55,12 @@ def validation_split(scenes: int, out: Path, sim_config: str, num_proc: int):
     builder.download_and_prepare(num_proc=num_proc)
     ds = builder.as_dataset(split="test")  # the builder's "test" range is moved to the validation seeds
     tmp = Path(tempfile.mkdtemp(prefix=".validation-", dir=out.parent))
-    ds.save_to_disk(str(tmp))
-    os.replace(tmp, out)  # never a half-written split at ``out``
+    try:  # never a half-written split at ``out``
+        ds.save_to_disk(str(tmp))
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return datasets.load_from_disk(str(out))
 
 
@@ -116,10 +122,9 @@ def main(argv=None) -> int:
     else:
         with ProcessPoolExecutor(args.jobs) as pool:
             results = list(pool.map(score, jobs))
-    tmp = out / ".results.json.tmp"
-    tmp.write_text(json.dumps({"pipeline": args.pipeline, "scenes": args.scenes, "examples": len(val),
-                               "seed_start": VALIDATION_SEED_START, "results": results}, indent=2) + "\n")
-    os.replace(tmp, out / "results.json")
+    atomic_write_text(out / "results.json", json.dumps({
+        "pipeline": args.pipeline, "scenes": args.scenes, "examples": len(val), "seed_start": VALIDATION_SEED_START,
+        "results": results}, indent=2) + "\n")
     print("| settings | followed | all axes | speed | turn | lane change | PDMS | L2 @ 4 s |\n|---|---|---|---|---|---|---|---|")
     for r in sorted(results, key=lambda r: -r["followed"]):
         print(f"| {json.dumps(r['settings']) if r['settings'] else 'the paper'} | {100 * r['followed']:.1f} | "
