@@ -216,7 +216,7 @@ def test_cli_takes_the_pipeline_folders_planning_settings(tmp_path, data_path):
     assert own["meta"]["num_trajectories"] == own["methods"]["vega"]["num_trajectories"] == 3
     assert own["meta"]["sampling"]["select"] == "medoid" and own["methods"]["vega"]["selection"] == "planner"
     # The chosen index is the medoid of the 3 plans the pipeline gives for the same call (seed 0, batch of 2).
-    rows = list(csv.DictReader(open(tmp_path / "own" / "per_example.csv")))
+    rows = list(csv.DictReader((tmp_path / "own" / "per_example.csv").read_text().splitlines()))
     ds = cli.load_examples(data_path, "train", None, 2)
     ex = [ds[i] for i in range(2)]
     tiny.set_progress_bar_config(disable=True)

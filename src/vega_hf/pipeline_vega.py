@@ -49,6 +49,11 @@ from .processing_vega import (actions_to_plan, check_tokenizer, clean_action_blo
 
 logger = logging.get_logger(__name__)
 
+
+def _medoid_select(scene, plans) -> int:
+    """``select="medoid"``: the consensus plan of the scene's N (``medoid_index``)."""
+    return medoid_index(plans)
+
 # Module written next to model_index.json so that DiffusionPipeline.from_pretrained(dir, trust_remote_code=True)
 # finds this class (diffusers otherwise looks the class name up inside diffusers itself).
 SHIM_MODULE = "vega_pipeline"
@@ -298,6 +303,8 @@ class VegaPipeline(DiffusionPipeline):
         s_img = check_scale("image_guidance_scale", pick(image_guidance_scale, "image_guidance_scale"))
         num_trajectories = check_num_trajectories("num_trajectories", pick(num_trajectories, "num_trajectories"))
         select = check_select(pick(select, "select"))
+        if select == "medoid":  # the built-in by name goes through the same per-scene path as any callable
+            select = _medoid_select
         if output_type not in OUTPUT_TYPES:
             raise ValueError(f"output_type: expected one of {list(OUTPUT_TYPES)}, got {output_type!r}")
         if generate_future_image:
@@ -335,9 +342,7 @@ class VegaPipeline(DiffusionPipeline):
 
         # 4. Best-of-N.
         selected = torch.zeros(b, dtype=torch.long)
-        if select == "medoid":
-            selected = torch.tensor([medoid_index(trajectories[i]) for i in range(b)], dtype=torch.long)
-        elif select is not None:
+        if select is not None:
             for i in range(b):
                 scene = request.scenes[i] if request.scenes[i] is not None else {
                     "index": i, "instruction": request.instructions[i] or config.default_instruction,
