@@ -40,7 +40,7 @@ from safetensors.torch import load_file
 from vega_hf.conversion.bagel import convert_bagel
 import diffusers.models.autoencoders.autoencoder_kl  # imported before the baseline
 import transformers.models.qwen2.tokenization_qwen2
-import vega_hf.pipeline_vega
+import vega_hf.pipelines.vega.pipeline_vega
 base, peak, stop = status(), dict(RssAnon=0, RssFile=0), False
 def sample():
     while not stop:

@@ -17,9 +17,9 @@ import time
 
 import torch
 
-from vega_hf.training_config import load_train_config
-from vega_hf.training_loop import Trainer
-from vega_hf.training_testing import TINY_VAE, synthetic_rows
+from vega_hf.training.config import load_train_config
+from vega_hf.training.loop import Trainer
+from vega_hf.testing_utils import TINY_VAE, synthetic_rows
 
 
 def main(argv=None) -> int:

@@ -31,10 +31,10 @@ import torch
 from diffusers import AutoencoderKL, FlowMatchEulerDiscreteScheduler
 
 from vega_hf import VegaConfig, VegaModel
-from vega_hf.pipeline_inputs import check_request
-from vega_hf.pipeline_vega import VegaPipeline
-from vega_hf.processing_vega import preprocess_frames
-from vega_hf.tokenization import offline_tokenizer
+from vega_hf.pipelines.vega.input_checks import check_request
+from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
+from vega_hf.models.vega.image_processing import preprocess_frames
+from vega_hf.models.vega.tokenization import offline_tokenizer
 
 INSTRUCTION = "Turn left at the next intersection."
 # FLUX-layout VAEs (16 latent channels, 8x downsampling): block widths, layers per block. "flux" is the real

@@ -22,9 +22,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 from helpers import INSTRUCTIONS, random_inputs  # noqa: E402
 
 from vega_hf import VegaConfig, VegaModel  # noqa: E402
-from vega_hf.configuration_vega import PROMPT_TEMPLATE  # noqa: E402
-from vega_hf.processing_inputs import train_tokenizer  # noqa: E402
-from vega_hf.processing_vega import build_training_sample, pack  # noqa: E402
+from vega_hf.models.vega.configuration_vega import PROMPT_TEMPLATE  # noqa: E402
+from vega_hf.models.vega.tokenization import train_tokenizer  # noqa: E402
+from vega_hf.models.vega.packing import pack
+from vega_hf.models.vega.sequence import build_training_sample  # noqa: E402
 
 
 def make_batch(config: VegaConfig, tokenizer, samples: int):

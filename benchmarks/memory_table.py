@@ -20,8 +20,8 @@ PROMPT_TOKENS = 100  # Qwen2.5 tokens of the prompt template + a short instructi
 def counts():
     from diffusers import AutoencoderKL
 
-    from vega_hf.training import apply_lora, count_parameters
-    from vega_hf.training_config import LoraSection
+    from vega_hf.training.lora import apply_lora, count_parameters
+    from vega_hf.training.config import LoraSection
 
     config = VegaConfig.vega_7b()
     with torch.device("meta"):

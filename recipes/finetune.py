@@ -8,7 +8,7 @@
 Trailing ``section.key=value`` arguments override the YAML (values parsed as YAML). ``--lora`` switches the
 LoRA block on. Killing the job and starting the same command again resumes from the latest checkpoint in
 ``training.output_dir`` (``training.resume=none`` starts over). Everything reusable lives in
-``vega_hf.training*``; this file only parses the command line.
+``vega_hf.training.components*``; this file only parses the command line.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import argparse
 import logging
 import sys
 
-from vega_hf.training_config import load_train_config
-from vega_hf.training_loop import train
+from vega_hf.training.config import load_train_config
+from vega_hf.training.loop import train
 
 
 def parse_args(argv=None):

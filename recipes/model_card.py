@@ -12,7 +12,7 @@ import argparse
 import shutil
 import sys
 
-from vega_hf.training_card import write_model_card
+from vega_hf.training.cards import write_model_card
 
 
 def main(argv=None) -> int:

@@ -12,9 +12,9 @@ import shutil
 import sys
 import tempfile
 
-from vega_hf.training_assets import instruction_corpus, train_sim_tokenizer
-from vega_hf.training_config import DataSection
-from vega_hf.training_data import load_rows
+from vega_hf.training.assets import instruction_corpus, train_sim_tokenizer
+from vega_hf.training.config import DataSection
+from vega_hf.training.data import load_rows
 
 
 def main(argv=None) -> int:

@@ -16,9 +16,9 @@ import tempfile
 
 import torch
 
-from vega_hf.training_assets import frame_pool, psnr, train_vae
-from vega_hf.training_config import DataSection
-from vega_hf.training_data import load_rows
+from vega_hf.training.assets import frame_pool, psnr, train_vae
+from vega_hf.training.config import DataSection
+from vega_hf.training.data import load_rows
 
 
 def main(argv=None) -> int:

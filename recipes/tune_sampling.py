@@ -22,8 +22,8 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from vega_hf.io_utils import atomic_write_text
-from vega_hf.pipeline_inputs import PAPER_SAMPLING
+from vega_hf.utils.io import atomic_write_text
+from vega_hf.pipelines.vega.input_checks import PAPER_SAMPLING
 
 VALIDATION_SEED_START = 20_000_000
 # The paper's settings first; then the guidance scales, the grid, and N plans with the consensus (medoid) choice.
@@ -82,7 +82,7 @@ def score(job: tuple) -> dict:
 
     from vega_hf.eval.baselines import PipelinePlanner
     from vega_hf.eval.runner import EvalConfig, Method, evaluate
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
     pipe = VegaPipeline.from_pretrained(pipeline)
     pipe.set_progress_bar_config(disable=True)

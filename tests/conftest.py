@@ -24,7 +24,7 @@ def _seed():
 @pytest.fixture(scope="module")
 def data_path(tmp_path_factory):
     """A saved synthetic dataset of 8 example rows (real schema) for the training and recipe tests."""
-    from vega_hf.training_testing import synthetic_rows
+    from vega_hf.testing_utils import synthetic_rows
 
     path = tmp_path_factory.mktemp("synthetic") / "rows"
     synthetic_rows(8).save_to_disk(str(path))

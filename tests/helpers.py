@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import torch
 
-from vega_hf.configuration_vega import VegaConfig
-from vega_hf.modeling_vega import VegaModel
-from vega_hf.processing_vega import build_training_sample, pack, select_future_index
-from vega_hf.tokenization import SAMPLE_INSTRUCTIONS, offline_tokenizer
+from vega_hf.models.vega.configuration_vega import VegaConfig
+from vega_hf.models.vega.modeling_vega import VegaModel
+from vega_hf.models.vega.packing import pack
+from vega_hf.models.vega.sequence import build_training_sample, select_future_index
+from vega_hf.models.vega.tokenization import SAMPLE_INSTRUCTIONS, offline_tokenizer
 
 INSTRUCTIONS = list(SAMPLE_INSTRUCTIONS)
 

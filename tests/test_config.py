@@ -5,7 +5,7 @@ from transformers import AutoConfig
 
 import vega_hf  # noqa: F401  (registers the Auto classes)
 from vega_hf import VegaConfig, VegaModel
-from vega_hf.configuration_vega import ACTION_MEAN, ACTION_STD, DEFAULT_INSTRUCTION
+from vega_hf.models.vega.configuration_vega import ACTION_MEAN, ACTION_STD, DEFAULT_INSTRUCTION
 
 
 def test_7b_preset_geometry():

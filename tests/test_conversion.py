@@ -16,7 +16,7 @@ from vega_hf.conversion.bagel import convert_bagel
 from vega_hf.conversion.checkpoint import LiveBytes, SafetensorsReader, ShardedWriter, parse_size
 from vega_hf.conversion.keys import PATCH_EMBED_SOURCE, is_fresh, map_key
 from vega_hf.conversion.vega import convert_vega
-from vega_hf.modeling_embeddings import sincos_1d_table
+from vega_hf.models.vega.embeddings import sincos_1d_table
 
 
 def _convert(layout: str, src, out, **kw):
@@ -63,7 +63,7 @@ def test_converted_folder_loads_with_zero_missing_or_unexpected_keys(converted):
     assert first + 23 < cfg.vocab_size
     assert tok.convert_tokens_to_ids("<|action_start|>") == cfg.action_start_token_id
     index = json.loads((out / "model_index.json").read_text())
-    assert index["model"] == ["vega_hf.modeling_vega", "VegaModel"] and index["vae"] == ["diffusers", "AutoencoderKL"]
+    assert index["model"] == ["vega_hf", "VegaModel"] and index["vae"] == ["diffusers", "AutoencoderKL"]
     record = json.loads((out / "conversion.json").read_text())
     assert record["layout"] == layout and record["mapped"] == len(result.plan.renames)
     assert max(result.table_deviation.values()) < 1e-6  # the release's sin-cos tables = VegaModel's own
@@ -241,7 +241,7 @@ def test_bf16_release_keeps_its_dtype_unless_told(tmp_path):
 
 
 def test_index_sharded_release_and_cli(tmp_path, capsys):
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
 
     src = write_release(tmp_path / "rel", layout="vega", weights_name="full.safetensors")
     sd = load_file(str(src / "full.safetensors"))
@@ -271,7 +271,7 @@ def test_model_tensors_are_not_all_equal_sizes():
 def test_converted_folder_is_a_vega_pipeline(converted, tmp_path):
     import numpy as np
 
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
     layout, src, out, result = converted
     pipe = VegaPipeline.from_pretrained(out)

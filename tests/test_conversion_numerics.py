@@ -22,7 +22,9 @@ from transformers import AutoTokenizer
 from vega_hf import VegaModel
 from vega_hf.conversion.bagel import convert_bagel
 from vega_hf.conversion.vega import convert_vega
-from vega_hf.processing_vega import build_context, build_training_sample, noisy_image_block, pack, patchify
+from vega_hf.models.vega.image_processing import patchify
+from vega_hf.models.vega.packing import pack
+from vega_hf.models.vega.sequence import build_context, build_training_sample, noisy_image_block
 
 EXPERTS = ("und", "gen", "act")
 

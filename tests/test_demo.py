@@ -9,10 +9,10 @@ import pytest
 import torch
 from PIL import Image
 
-from vega_hf import demo
+from vega_hf.commands import demo
 from vega_hf.sim.camera import Camera
 from vega_hf.sim.config import SimConfig
-from vega_hf.visualisation import project_plan
+from vega_hf.utils.visualisation import project_plan
 
 from helpers import tiny_model, tiny_tokenizer, tiny_vae
 
@@ -21,7 +21,7 @@ from helpers import tiny_model, tiny_tokenizer, tiny_vae
 def tiny_pipeline(tmp_path_factory):
     from diffusers import FlowMatchEulerDiscreteScheduler
 
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
     path = tmp_path_factory.mktemp("pipe") / "tiny"
     VegaPipeline(model=tiny_model(), vae=tiny_vae(), scheduler=FlowMatchEulerDiscreteScheduler(shift=3.0),

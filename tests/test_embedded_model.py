@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from vega_hf import demo
+from vega_hf.commands import demo
 
 ASSET = demo.embedded_pipeline_path()
 pytestmark = pytest.mark.skipif(not (ASSET / "model_index.json").is_file(),
@@ -31,7 +31,7 @@ def test_embedded_folder_is_complete_and_loads_without_missing_keys():
 
 
 def test_embedded_model_follows_instructions_on_held_out_scenes():
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
     from vega_hf.sim.dataset import TEST_SEED_START
 
     pipe = VegaPipeline.from_pretrained(str(ASSET))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vega_hf.data.instructions import DEFAULT_INSTRUCTION, classify_trajectory
-from vega_hf.eval import cli
+from vega_hf.commands import evaluate as cli
 from vega_hf.eval.baselines import (PipelinePlanner, constant_velocity_planner, example_past_actions,
                                      expert_planner, pipeline_past_actions)
 from vega_hf.eval.runner import EvalConfig, Method, evaluate
@@ -159,7 +159,7 @@ def test_cli_runs_baselines_on_a_saved_dataset(tmp_path, examples):
     ds = datasets.Dataset.from_list([{k: v for k, v in ex.items() if k not in ("history_images", "future_images",
                                                                              "camera")} for ex in examples])
     ds.save_to_disk(str(tmp_path / "ds"))
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
 
     rc = main(["evaluate", "--dataset", str(tmp_path / "ds"), "--baselines", "expert,constant_velocity",
                "--output", str(tmp_path / "out"), "--no-progress"])
@@ -201,10 +201,10 @@ def test_pipeline_planner_gives_interleaved_models_their_past_actions(examples):
 def test_cli_takes_the_pipeline_folders_planning_settings(tmp_path, data_path):
     import torch
 
-    from vega_hf.cli import main
-    from vega_hf.pipeline_cli import random_tiny_pipeline
-    from vega_hf.pipeline_guidance import medoid_index
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.commands.cli import main
+    from vega_hf.commands.plan import random_tiny_pipeline
+    from vega_hf.pipelines.vega.guidance import medoid_index
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
     tiny = random_tiny_pipeline()
     sampling = {"num_trajectories": 3, "select": "medoid", "num_inference_steps": 3}

@@ -7,7 +7,7 @@ from vega_hf.data import instructions as ins
 from vega_hf.data.instructions import (DEFAULT_INSTRUCTION, InstructionLabels, annotate, classify_trajectory,
                                        render_instruction)
 from vega_hf.data.schema import LANE_CHANGE_LABELS, SPEED_LABELS, TURN_LABELS
-from vega_hf.poses import local_to_global
+from vega_hf.utils.poses import local_to_global
 
 
 def trajectory(speed, curvature=lambda s: 0.0, lateral=lambda t: 0.0, dt=0.01):
@@ -25,7 +25,7 @@ def trajectory(speed, curvature=lambda s: 0.0, lateral=lambda t: 0.0, dt=0.01):
     heading = np.arctan2(np.gradient(y), np.gradient(x))
     idx = np.round((np.arange(-1.5, 5.01, 0.5) + 1.5) / dt).astype(int)
     poses = np.stack([x[idx], y[idx], heading[idx]], -1)
-    from vega_hf.poses import global_to_local
+    from vega_hf.utils.poses import global_to_local
 
     return global_to_local(poses, poses[3].copy())
 

@@ -9,11 +9,11 @@ from helpers import INSTRUCTIONS, random_inputs, tiny_config, tiny_model, tiny_t
 from transformers import AutoModel, SiglipVisionModel
 
 from vega_hf import VegaConfig, VegaModel
-from vega_hf.modeling_attention import GroupedMask
-from vega_hf.modeling_embeddings import encode_vit_patches, sincos_1d, sincos_2d_table, timestep_embedding
-from vega_hf.processing_inputs import grid_position_ids, patchify
-from vega_hf.processing_vega import (build_context, clean_action_block, join, noisy_action_block,
-                                     noisy_image_block, pack)
+from vega_hf.models.vega.attention import GroupedMask
+from vega_hf.models.vega.embeddings import encode_vit_patches, sincos_1d, sincos_2d_table, timestep_embedding
+from vega_hf.models.vega.image_processing import grid_position_ids, patchify
+from vega_hf.models.vega.packing import join, pack
+from vega_hf.models.vega.sequence import build_context, clean_action_block, noisy_action_block, noisy_image_block
 
 
 @pytest.fixture(scope="module")

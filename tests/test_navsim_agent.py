@@ -26,7 +26,7 @@ def devkit(request):
     import navsim.agents.abstract_agent as aa
 
     aa.API_VERSION = version
-    import vega_hf.navsim_agent as agent_module
+    import vega_hf.eval.navsim.agent as agent_module
 
     agent_module = importlib.reload(agent_module)
     from navsim.common import dataclasses as dc
@@ -148,7 +148,7 @@ def test_write_submission_v1_structure(devkit, tmp_path):
 
 
 def test_module_imports_without_the_devkit():
-    import vega_hf.navsim_agent as m
+    import vega_hf.eval.navsim.agent as m
 
     if m.HAVE_NAVSIM:  # pragma: no cover - only where the real devkit is installed
         pytest.skip("the NAVSIM devkit is installed")
@@ -160,8 +160,8 @@ def test_module_imports_without_the_devkit():
 
 def test_hydra_yaml_targets_the_agent():
     cfg = yaml.safe_load(YAML.read_text())
-    assert cfg["_target_"] == "vega_hf.navsim_agent.VegaAgent"
-    import vega_hf.navsim_agent as m
+    assert cfg["_target_"] == "vega_hf.eval.navsim.agent.VegaAgent"
+    import vega_hf.eval.navsim.agent as m
 
     params = inspect.signature(m.VegaAgent.__init__).parameters
     assert {k for k in cfg if not k.startswith("_")} <= set(params)

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from test_navsim_reader import K, SPLIT, build_log
-from vega_hf.cli import main as cli_main
+from vega_hf.commands.cli import main as cli_main
 from vega_hf.data import instructions
 from vega_hf.data import openscene_format as osf
 from vega_hf.data.annotations import AnnotationRecord, AnnotationWriter, read_annotations

@@ -11,7 +11,7 @@ from vega_hf.data.instructscene import InstructScene, InstructSceneConfig, iter_
 from vega_hf.data.navsim import NavsimReader, load_scene_filter
 from vega_hf.data.navsim_export import export_examples
 from vega_hf.data.safe_pickle import load_pickle_file
-from vega_hf.poses import deltas_to_poses
+from vega_hf.utils.poses import deltas_to_poses
 
 EXACT_FIELDS = ("token", "instruction", "instruction_source", "labels")
 OPENSCENE_KEYS = {"token", "frame_idx", "timestamp", "log_name", "log_token", "scene_name", "scene_token",
@@ -146,7 +146,7 @@ def test_builder_matches_the_source_examples_field_by_field(exported, tmp_path):
 
 def test_sim_export_matches_the_sim_builder(tmp_path):
     """Acceptance 1: export the sim builder's scenes; reader and builder give its examples back."""
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
     from vega_hf.sim.dataset import InstructSceneSim
 
     sim = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path / "sim"), num_train_scenes=0, num_test_scenes=2)
@@ -172,7 +172,7 @@ def test_sim_export_matches_the_sim_builder(tmp_path):
 
 
 def test_export_command_errors(tmp_path):
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
 
     assert main(["sim", "export-navsim", "--out", str(tmp_path), "--num-scenes", "0"]) == 2
     assert main(["sim", "export-navsim", "--out", str(tmp_path), "--sim-config", "huge"]) == 2

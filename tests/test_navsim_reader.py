@@ -11,7 +11,7 @@ from vega_hf.data.navsim import (
     NavsimReader, SceneFilter, camera_calibration, load_scene_filter, quaternion_matrix, quaternion_yaw,
     read_token_list, resolve_sensor_path, split_paths,
 )
-from vega_hf.poses import local_to_global
+from vega_hf.utils.poses import local_to_global
 
 SPLIT = "mini"
 K = np.array([[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]])

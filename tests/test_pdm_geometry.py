@@ -2,17 +2,9 @@
 
 import numpy as np
 
-from vega_hf.geometry2d import (
-    convex_polygons_intersect_polygon,
-    convex_polygons_overlap,
-    oriented_box_corners,
-    points_in_polygon,
-    points_in_polygons,
-    points_in_polygons_banded,
-    rectangles_overlap,
-    segment_rectangle_overlap,
-    segments_intersect,
-)
+from vega_hf.utils.geometry2d import (convex_polygons_intersect_polygon, convex_polygons_overlap, oriented_box_corners,
+                                      points_in_polygon, points_in_polygons, points_in_polygons_banded,
+                                      rectangles_overlap, segment_rectangle_overlap, segments_intersect)
 
 RNG = np.random.default_rng(0)
 

@@ -9,11 +9,13 @@ import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
 from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
 
-from vega_hf import poses as P
-from vega_hf.pipeline_guidance import guide_actions, guide_image, make_scheduler
-from vega_hf.pipeline_vega import VegaPipeline
-from vega_hf.processing_vega import (build_context, clean_action_block, noisy_action_block, noisy_image_block,
-                                     normalise, pack, patchify, unpatchify)
+from vega_hf.utils import poses as P
+from vega_hf.pipelines.vega.guidance import guide_actions, guide_image, make_scheduler
+from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
+from vega_hf.models.vega.action_space import normalise
+from vega_hf.models.vega.image_processing import patchify, unpatchify
+from vega_hf.models.vega.packing import pack
+from vega_hf.models.vega.sequence import build_context, clean_action_block, noisy_action_block, noisy_image_block
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ from diffusers import DiffusionPipeline, FlowMatchEulerDiscreteScheduler
 from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
 from PIL import Image
 
-from vega_hf import cli
-from vega_hf.pipeline_vega import VegaPipeline
+from vega_hf.commands import cli
+from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
 
 @pytest.fixture(scope="module")

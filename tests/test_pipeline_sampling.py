@@ -9,9 +9,9 @@ import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
 from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
 
-from vega_hf.pipeline_guidance import medoid_index
-from vega_hf.pipeline_inputs import PAPER_SAMPLING
-from vega_hf.pipeline_vega import VegaPipeline
+from vega_hf.pipelines.vega.guidance import medoid_index
+from vega_hf.pipelines.vega.input_checks import PAPER_SAMPLING
+from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
 TUNED = {"num_inference_steps": 4, "text_guidance_scale": 2.0, "num_trajectories": 3, "select": "medoid"}
 

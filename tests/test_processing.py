@@ -7,12 +7,14 @@ import pytest
 import torch
 from helpers import random_inputs, tiny_config, tiny_tokenizer
 
-from vega_hf import poses as P
-from vega_hf.processing_inputs import (actions_to_plan, check_tokenizer, fit_size, from_action_space,
-                                       grid_position_ids, past_actions_from_poses, patchify, plan_to_actions,
-                                       resize_image, to_action_space, tokenize_prompt, unpatchify)
-from vega_hf.processing_vega import (Block, build_context, build_training_sample, clean_action_block, join,
-                                     noisy_action_block, noisy_image_block, pack)
+from vega_hf.utils import poses as P
+from vega_hf.models.vega.action_space import (actions_to_plan, from_action_space, normalised_past_actions,
+                                              plan_to_actions, to_action_space)
+from vega_hf.models.vega.image_processing import fit_size, grid_position_ids, patchify, resize_image, unpatchify
+from vega_hf.models.vega.tokenization import check_tokenizer, tokenize_prompt
+from vega_hf.models.vega.packing import Block, join, pack
+from vega_hf.models.vega.sequence import (build_context, build_training_sample, clean_action_block, noisy_action_block,
+                                          noisy_image_block)
 
 # Hand-written expected mask of the worked example (rows = queries, columns = keys).
 WORKED_MASK = """
@@ -248,7 +250,7 @@ def test_action_helpers_against_hand_computed_values():
     assert torch.allclose(actions, expected, atol=1e-9)
     assert torch.allclose(actions_to_plan(actions, config), poses, atol=1e-9)
     hist = torch.tensor([[-10.0, 0.0, 0.0], [-5.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
-    past = past_actions_from_poses(hist, config)
+    past = normalised_past_actions(hist, config)
     assert torch.allclose(past[:, 0], torch.full((2,), (5.0 - 2.2210) / 1.4761, dtype=torch.float64))
     assert math.isclose(float(past[0, 2]), (0 - 0.0106) / 0.0563, rel_tol=1e-9)
 
@@ -296,7 +298,7 @@ def test_companded_dx_against_hand_computed_values():
     # Past actions are normalised in that space; plan targets are offsets from the companded last past step.
     past = deltas[3:6]  # last past step: dx 5 m
     hist = torch.cat([torch.zeros(1, 3, dtype=torch.float64), P.deltas_to_poses(past)])
-    assert torch.allclose(past_actions_from_poses(hist, config)[:, 0], (want[3:6] - 2.5) / 0.8, atol=1e-9)
+    assert torch.allclose(normalised_past_actions(hist, config)[:, 0], (want[3:6] - 2.5) / 0.8, atol=1e-9)
     plan = P.deltas_to_poses(deltas[:1].expand(8, 3) * torch.tensor([0.0, 1.0, 1.0], dtype=torch.float64))
     actions = plan_to_actions(plan, config, past)  # stopping dead from 5 m per step
     assert torch.allclose(actions[:, 0], torch.full((8,), (0.0 - 3.5) / 0.8, dtype=torch.float64), atol=1e-9)
@@ -310,7 +312,7 @@ def test_frames_to_training_step_end_to_end():
     from helpers import tiny_model, tiny_vae
     from PIL import Image
 
-    from vega_hf.processing_vega import preprocess_frames, vae_decode, vae_encode
+    from vega_hf.models.vega.image_processing import preprocess_frames, vae_decode, vae_encode
 
     config, tok, vae = tiny_config(), tiny_tokenizer(), tiny_vae()
     g = torch.Generator().manual_seed(0)

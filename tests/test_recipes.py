@@ -13,9 +13,9 @@ import pytest
 import torch
 import yaml
 
-from vega_hf.training_config import load_train_config, read_yaml
-from vega_hf.training_loop import Trainer
-from vega_hf.training_testing import tiny_overrides
+from vega_hf.training.config import load_train_config, read_yaml
+from vega_hf.training.loop import Trainer
+from vega_hf.testing_utils import tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
@@ -55,11 +55,11 @@ def test_every_config_runs_two_steps_on_the_tiny_model(path, data_path, tmp_path
     if lora:
         from peft import PeftModel
 
-        from vega_hf.pipeline_vega import VegaPipeline
+        from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
         assert 0 < trainer.param_counts["trainable"] < trainer.param_counts["total"] / 2
         pipe = VegaPipeline.from_pretrained(result.export_dir)  # merged EMA weights
-        from vega_hf.training import build_model
+        from vega_hf.training.components import build_model
 
         base = build_model(cfg)  # the frozen base: the same seeded initialisation
         adapter = PeftModel.from_pretrained(base, str(Path(result.export_dir) / "lora_adapter"))
@@ -109,7 +109,7 @@ def test_accelerate_configs_are_valid(path):
         assert cfg.num_processes == 8 and cfg.mixed_precision == "bf16"
         assert f["fsdp_reshard_after_forward"] == "HYBRID_SHARD" and f["fsdp_activation_checkpointing"] is True
         assert f["fsdp_transformer_layer_cls_to_wrap"].split(",")[0] == "VegaDecoderLayer"
-        from vega_hf.modeling_attention import VegaDecoderLayer  # the wrapped class exists under that name
+        from vega_hf.models.vega.attention import VegaDecoderLayer  # the wrapped class exists under that name
 
         assert VegaDecoderLayer.__name__ == "VegaDecoderLayer"
     if path.stem == "deepspeed_zero3":
@@ -155,8 +155,8 @@ def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path):
 
     from vega_hf.eval.baselines import PipelinePlanner
     from vega_hf.eval.runner import EvalConfig, Method, evaluate
-    from vega_hf.pipeline_cli import random_tiny_pipeline
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.commands.plan import random_tiny_pipeline
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
     spec = importlib.util.spec_from_file_location("tune_sampling", ROOT / "recipes" / "tune_sampling.py")
     tune = importlib.util.module_from_spec(spec)

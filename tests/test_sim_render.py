@@ -88,7 +88,7 @@ def test_bev(scene):
 
 
 def test_preview_cli(tmp_path):
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
 
     out = tmp_path / "p.png"
     assert main(["sim", "preview", "--seed", "2", "--out", str(out), "--width", "64", "--height", "36"]) == 0
@@ -99,7 +99,7 @@ def test_preview_cli(tmp_path):
 def test_export_navsim_guard_when_module_missing(monkeypatch, capsys):
     import sys
 
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
 
     monkeypatch.setitem(sys.modules, "vega_hf.data.navsim_export", None)  # makes the import fail
     assert main(["sim", "export-navsim"]) == 2

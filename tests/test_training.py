@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from vega_hf import poses as P
-from vega_hf.configuration_vega import VegaConfig
-from vega_hf.training import EMA, apply_lora, count_parameters, list_checkpoints, lora_target_regex
-from vega_hf.training_config import LoraSection, apply_overrides, load_train_config
-from vega_hf.training_data import EpochSampler, example_targets, frame_window
-from vega_hf.training_loop import Trainer
-from vega_hf.training_testing import synthetic_rows, synthetic_trajectory, tiny_overrides
+from vega_hf.utils import poses as P
+from vega_hf.models.vega.configuration_vega import VegaConfig
+from vega_hf.training.checkpointing import list_checkpoints
+from vega_hf.training.ema import EMA
+from vega_hf.training.lora import apply_lora, count_parameters, lora_target_regex
+from vega_hf.training.config import LoraSection, apply_overrides, load_train_config
+from vega_hf.training.data import EpochSampler, example_targets, frame_window
+from vega_hf.training.loop import Trainer
+from vega_hf.testing_utils import synthetic_rows, synthetic_trajectory, tiny_overrides
 
 from helpers import tiny_model, tiny_tokenizer, training_batch
 
@@ -55,7 +57,7 @@ def test_unset_environment_variable_is_refused(monkeypatch, data_path, tmp_path)
     monkeypatch.delenv("VEGA_INIT", raising=False)
     cfg = load_train_config("recipes/configs/vega_7b_navsim.yaml")
     assert cfg.model.pretrained == "${VEGA_INIT}"
-    from vega_hf.training import build_model
+    from vega_hf.training.components import build_model
 
     with pytest.raises(ValueError, match="model.pretrained.*not set"):
         build_model(cfg)
@@ -146,7 +148,7 @@ def _lora_expected(model, experts, modules, r):
 def test_lora_trains_only_targeted_experts_and_round_trips(tmp_path):
     from peft import PeftModel
 
-    from vega_hf.modeling_vega import VegaModel
+    from vega_hf.models.vega.modeling_vega import VegaModel
 
     tok = tiny_tokenizer()
     base = tiny_model(seed=1)
@@ -248,7 +250,7 @@ def test_oversampling_repeats_rows_of_a_speed_label_every_epoch(data_path, tmp_p
 # ------------------------------------------------------------------------------------------------- export
 
 def test_export_writes_an_ema_pipeline_with_card(data_path, tmp_path):
-    from vega_hf.pipeline_vega import VegaPipeline
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 
     cfg = tiny_cfg(data_path, tmp_path / "run", steps=2, extra=["export.enabled=true", "ema.decay=0.5",
                                                                  f"export.model_card={tmp_path / 'card.md'}",
@@ -278,7 +280,7 @@ def test_model_card_includes_evaluation_tables(tmp_path):
     from vega_hf.eval.baselines import expert_planner
     from vega_hf.eval.runner import EvalConfig, Method, evaluate
     from vega_hf.eval.tables import summary_to_json
-    from vega_hf.training_card import write_model_card
+    from vega_hf.training.cards import write_model_card
 
     result = evaluate(synthetic_rows(2), [Method("expert", expert_planner, description="ground truth")],
                       EvalConfig(progress=False))

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import torch
 
-from vega_hf.configuration_vega import SPECIAL_TOKENS, VegaConfig
-from vega_hf.processing_vega import check_tokenizer, tokenize_prompt, vae_encode
-from vega_hf.training_assets import frame_pool, instruction_corpus, psnr, sim_vae, train_sim_tokenizer, train_vae
-from vega_hf.training_testing import synthetic_rows
+from vega_hf.models.vega.configuration_vega import SPECIAL_TOKENS, VegaConfig
+from vega_hf.models.vega.image_processing import vae_encode
+from vega_hf.models.vega.tokenization import check_tokenizer, tokenize_prompt
+from vega_hf.training.assets import frame_pool, instruction_corpus, psnr, sim_vae, train_sim_tokenizer, train_vae
+from vega_hf.testing_utils import synthetic_rows
 
 
 def test_sim_tokenizer_has_markers_first_and_round_trips(tmp_path):

@@ -182,7 +182,7 @@ def test_interrupted_run_resumes_with_every_token_once(tiny_vlm, navsim_tree, fa
 
 
 def test_cli_vlm_end_to_end(tiny_vlm, navsim_tree, fast_prompts, tmp_path):
-    from vega_hf.cli import main
+    from vega_hf.commands.cli import main
 
     out = tmp_path / "cli.jsonl"
     argv = ["annotate", "vlm", "--navsim-root", str(navsim_tree), "--split", "mini", "--out", str(out),

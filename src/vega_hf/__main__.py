@@ -2,6 +2,6 @@
 
 import sys
 
-from vega_hf.cli import main
+from vega_hf.commands.cli import main
 
 sys.exit(main())

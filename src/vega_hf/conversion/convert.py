@@ -23,8 +23,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..modeling_embeddings import VegaPositionTable
-from ..modeling_vega import VegaModel
+from ..models.vega.embeddings import VegaPositionTable
+from ..models.vega.modeling_vega import VegaModel
 from .checkpoint import LiveBytes, SafetensorsReader, ShardedWriter, atomic_directory, write_json
 from .keys import Plan, apply_transform, build_plan
 from .pipeline_folder import write_pipeline_files

@@ -1,4 +1,4 @@
-"""Rename tables: BAGEL-7B-MoT / Vega release tensor names -> :class:`~vega_hf.modeling_vega.VegaModel` names.
+"""Rename tables: BAGEL-7B-MoT / Vega release tensor names -> :class:`~vega_hf.VegaModel` names.
 
 Source layout (architecture.md §9; ``ema.safetensors``, unprefixed keys; ``LM.`` = ``language_model.model.``),
 one line per family, release key -> VegaModel key:

@@ -9,12 +9,10 @@ adds it; the result is the folder ``VegaPipeline.save_pretrained`` would write.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
 
-from .checkpoint import write_json
 
 
 def default_scheduler():
@@ -29,8 +27,9 @@ def write_pipeline_files(out, config, tokenizer, vae_dir: str = "vae") -> None:
     (``model/`` and ``vae/`` are written by the caller; ``vae/config.json`` must exist)."""
     from diffusers import AutoencoderKL
 
-    from .. import pipeline_vega
-    from ..modeling_vega import VegaModel
+    from ..pipelines.vega import pipeline_vega
+    from ..pipelines.vega.folder import write_folder_files
+    from ..models.vega.modeling_vega import VegaModel
 
     out = Path(out)
     scheduler = default_scheduler()
@@ -41,9 +40,4 @@ def write_pipeline_files(out, config, tokenizer, vae_dir: str = "vae") -> None:
     scheduler.save_pretrained(out / "scheduler")
     tokenizer.save_pretrained(out / "tokenizer")
     pipe.save_config(out)
-    # As VegaPipeline.save_pretrained: the shim lets DiffusionPipeline.from_pretrained(out, trust_remote_code=True)
-    # find the class; VegaPipeline.from_pretrained(out) does not need it.
-    (out / f"{pipeline_vega.SHIM_MODULE}.py").write_text(pipeline_vega.SHIM_SOURCE)
-    index = json.loads((out / "model_index.json").read_text())
-    index["_class_name"] = [pipeline_vega.SHIM_MODULE, type(pipe).__name__]
-    write_json(out / "model_index.json", index)
+    write_folder_files(out, type(pipe).__name__)  # as VegaPipeline.save_pretrained does

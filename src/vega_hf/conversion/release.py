@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..configuration_vega import VegaConfig
+from ..models.vega.configuration_vega import VegaConfig
 
 WEIGHT_CANDIDATES = ("ema.safetensors", "model.safetensors.index.json", "model.safetensors")
 PAPER_ACT_SIZES = (256, 1024)  # act expert hidden / MLP width (paper, architecture.md §2)

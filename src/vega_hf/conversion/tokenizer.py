@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..configuration_vega import SPECIAL_TOKENS
+from ..models.vega.configuration_vega import SPECIAL_TOKENS
 
 ACTION_TOKENS = (SPECIAL_TOKENS["action_start"], SPECIAL_TOKENS["action_end"])
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt")

@@ -52,7 +52,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from vega_hf.data.schema import LANE_CHANGE_LABELS, SPEED_LABELS, TURN_LABELS
-from vega_hf.poses import global_to_local, wrap_angle
+from vega_hf.utils.poses import global_to_local, wrap_angle
 
 DEFAULT_INSTRUCTION = "Drive smoothly and safely according to the observations."
 

@@ -14,7 +14,7 @@ a gap of more than ``max_gap_s`` (0.55 s) between consecutive frames of a window
 there, so "frame k" would not be "k x 0.5 s"), and a missing CAM_F0 image for any frame the caller needs.
 
 Conventions: poses are (x, y, heading) in float64, in the ego frame of the current frame (rear axle, x forward,
-y left, heading CCW, see :mod:`vega_hf.poses`); the heading of a frame is the yaw of ``ego2global_rotation``
+y left, heading CCW, see :mod:`vega_hf.utils.poses`); the heading of a frame is the yaw of ``ego2global_rotation``
 (w, x, y, z) computed as pyquaternion's ``yaw_pitch_roll[0]`` (what NAVSIM uses).
 """
 
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vega_hf.data.safe_pickle import load_pickle_file
-from vega_hf.poses import global_to_local
+from vega_hf.utils.poses import global_to_local
 
 logger = logging.getLogger(__name__)
 

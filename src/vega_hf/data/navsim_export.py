@@ -31,7 +31,7 @@ import numpy as np
 from vega_hf.data import openscene_format as osf
 from vega_hf.data.annotations import AnnotationRecord
 from vega_hf.data.navsim import SPLITS
-from vega_hf.poses import global_to_local, local_to_global
+from vega_hf.utils.poses import global_to_local, local_to_global
 
 LIDAR2EGO_TRANSLATION = (0.0, 0.0, 1.8)  # m; illustrative roof mount above the rear axle
 DEFAULT_ORIGIN = (664_000.0, 3_997_000.0, 0.7)  # global pose of the first log's t0 (UTM-like magnitudes)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io_utils import atomic_write_bytes as _atomic_write_bytes
+from ..utils.io import atomic_write_bytes as _atomic_write_bytes
 
 CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 

@@ -19,7 +19,7 @@ One example = one (scene, instruction) pair:
 | ``camera`` | {intrinsic (3, 3), sensor2ego_rotation (3, 3), sensor2ego_translation (3), image_size (2)} | CAM_F0 calibration; image_size = (width, height) of the stored images |
 | ``geometry`` | str | ``SceneGeometry.to_json()`` or "" where unknown |
 
-The plan the model learns is poses[4:12] (8 poses at 0.5 s); see :mod:`vega_hf.poses` for the action deltas.
+The plan the model learns is poses[4:12] (8 poses at 0.5 s); see :mod:`vega_hf.utils.poses` for the action deltas.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Public API:
   ``plan_diversity``, ``scene_diversity``.
 - :mod:`~vega_hf.eval.runner`: ``evaluate(examples, methods, EvalConfig) -> EvalResult``; planners in
   :mod:`~vega_hf.eval.baselines`; tables in :mod:`~vega_hf.eval.tables`; ``vega-hf evaluate`` in
-  :mod:`~vega_hf.eval.cli`.
+  :mod:`~vega_hf.commands.evaluate`.
 """
 
 from .pdm import METRIC_COLUMNS, PDMConfig, PDMResult, best_of_n, score_plans

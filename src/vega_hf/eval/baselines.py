@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..data.schema import NUM_HISTORY, PLAN_SLICE
-from ..poses import poses_to_deltas
+from ..utils.poses import past_actions_from_poses
 
 PLAN_TIMES = np.arange(1, 9) * 0.5  # s
 
@@ -29,8 +29,7 @@ def example_past_actions(example) -> np.ndarray:
     """(3, 3) raw past ego deltas of an example, oldest first: t = -1.5 -> -1.0 -> -0.5 -> 0.0 s, each
     (dx, dy, dtheta) in m, m, rad in the frame of the earlier pose (what ``VegaPipeline(past_actions=)``
     takes for a model trained with ``history_actions="interleave"``)."""
-    history = example_poses(example)[:NUM_HISTORY]
-    return poses_to_deltas(history[1:], start=history[0])
+    return past_actions_from_poses(example_poses(example)[:NUM_HISTORY])
 
 
 def pipeline_past_actions(pipe, examples):

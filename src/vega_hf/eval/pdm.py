@@ -33,17 +33,8 @@ import numpy as np
 
 from ..sim.geometry import SceneGeometry
 from .comfort import comfort_v1, extended_comfort, history_comfort, history_states
-from .metrics import (
-    EgoGeometry,
-    drivable_area_compliance,
-    driving_direction_compliance,
-    ego_areas,
-    lane_keeping,
-    no_at_fault_collision,
-    raw_progress,
-    time_to_collision,
-    traffic_light_compliance,
-)
+from .metrics import (EgoGeometry, drivable_area_compliance, driving_direction_compliance, ego_areas, lane_keeping,
+                      no_at_fault_collision, raw_progress, time_to_collision, traffic_light_compliance)
 from .scene import ScenePrimitives, prepare_scene
 from .tracking import BicycleConfig, LQRConfig, _check_plans, simulate_plans
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry2d import oriented_box_corners
+from ..utils.geometry2d import oriented_box_corners
 from ..sim.geometry import STATIC_CATEGORIES, Route, SceneGeometry
 
 # The devkit's observation covers the 4 s horizon plus the 1 s TTC look-ahead at 10 Hz.

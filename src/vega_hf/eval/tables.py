@@ -13,7 +13,7 @@ import json
 import math
 from pathlib import Path
 
-from ..io_utils import atomic_write_text
+from ..utils.io import atomic_write_text
 
 PDM_SHOWN = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "lk", "hc", "ec", "pdms", "epdms")
 OPEN_LOOP_SHOWN = ("l2_1s", "l2_2s", "l2_3s", "l2_4s", "ade", "fde")

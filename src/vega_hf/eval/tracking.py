@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..poses import wrap_angle
+from ..utils.poses import wrap_angle
 from ..sim.geometry import EgoParameters, EgoState
 
 X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, YAW_RATE, YAW_ACC = range(11)

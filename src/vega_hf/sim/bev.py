@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
-from vega_hf.geometry2d import oriented_box_corners
+from vega_hf.utils.geometry2d import oriented_box_corners
 from vega_hf.sim.render import COLORS, VERGE
 from vega_hf.sim.traffic import GREEN, RED, T0_INDEX, YELLOW
 

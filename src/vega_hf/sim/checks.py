@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from vega_hf.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygon
-from vega_hf.poses import wrap_angle
+from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygon
+from vega_hf.utils.poses import wrap_angle
 
 # NAVSIM comfort limits (navsim.md section 5), applied here to finite differences of 2 Hz poses.
 COMFORT_LIMITS = {

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vega_hf.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygon
-from vega_hf.poses import wrap_angle
+from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygon
+from vega_hf.utils.poses import wrap_angle
 from vega_hf.sim.checks import comfort_ok
 from vega_hf.sim.geometry import EgoParameters
 from vega_hf.sim.paths import Path

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vega_hf.poses import global_to_local
+from vega_hf.utils.poses import global_to_local
 from vega_hf.sim.geometry import (EgoState, Lane, MapArea, ObjectTrack, Route, SceneGeometry, TrafficLight)
 from vega_hf.sim.paths import simplify_mask
 from vega_hf.sim.traffic import RED, T0_INDEX

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vega_hf.poses import wrap_angle
+from vega_hf.utils.poses import wrap_angle
 
 
 def resample(xy: np.ndarray, spacing: float = 1.0) -> np.ndarray:
@@ -180,7 +180,7 @@ class Path:
 
     def project(self, points) -> tuple[np.ndarray, np.ndarray]:
         """(..., 2) points -> (s, d): arclength and signed lateral offset (left positive)."""
-        from vega_hf.geometry2d import project_to_polyline
+        from vega_hf.utils.geometry2d import project_to_polyline
 
         s, d, _ = project_to_polyline(points, self.xy)
         return s, d

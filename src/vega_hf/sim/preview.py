@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from PIL import Image, ImageDraw
 
-from vega_hf.io_utils import atomic_open
+from vega_hf.utils.io import atomic_open
 
 from vega_hf.sim.bev import intent_color
 

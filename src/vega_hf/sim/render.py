@@ -193,7 +193,7 @@ class FrontRenderer:
     # -- frames -------------------------------------------------------------------------------------------
     def render(self, ego_pose, time_index: int) -> Image.Image:
         """The front image with the ego rear axle at global ``ego_pose`` (3,) and agents at ``TIMES[time_index]``."""
-        from vega_hf.geometry2d import oriented_box_corners
+        from vega_hf.utils.geometry2d import oriented_box_corners
 
         img = self.background.copy()
         draw = ImageDraw.Draw(img)

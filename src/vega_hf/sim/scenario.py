@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vega_hf.geometry2d import convex_polygons_overlap, oriented_box_corners
+from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners
 from vega_hf.sim import roads
 from vega_hf.sim.expert import FRONT, REAR, WIDTH, Route, make_route
 from vega_hf.sim.traffic import T0_INDEX, TIMES, Agent, SignalPlan, Tracks, simulate

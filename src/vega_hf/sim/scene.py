@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vega_hf.data.instructions import classify_trajectory
-from vega_hf.poses import global_to_local
+from vega_hf.utils.poses import global_to_local
 from vega_hf.sim import config as C
 from vega_hf.sim.camera import Camera
 from vega_hf.sim.config import SimConfig
@@ -102,7 +102,7 @@ class Scene:
         if ego_pose.shape != (3,) or not np.isfinite(ego_pose).all():
             raise ValueError(f"ego_pose must be a finite (x, y, heading) of shape (3,), got shape {ego_pose.shape}")
         origin = self._internal["origin"]
-        from vega_hf.poses import local_to_global
+        from vega_hf.utils.poses import local_to_global
 
         glob = local_to_global(ego_pose[None], origin)[0]
         return self._renderer().render(glob, T0_INDEX + 5 * (t_index - 3))

@@ -1,0 +1,1 @@
+"""Models of vega-hf: ``models.vega`` is the Vega Mixture-of-Transformers (transformers layout)."""

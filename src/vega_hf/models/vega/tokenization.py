@@ -1,0 +1,136 @@
+"""Prompts and tokenizers: the prompt text, its token ids, marker checks, and an offline BPE tokenizer.
+
+The prompt and marker ids follow architecture.md §5. :func:`offline_tokenizer` is for small Vega models
+(tests, benchmarks, ``vega-hf plan --random-tiny``).
+
+Nothing is downloaded: a real byte-level BPE (``tokenizers``, with Qwen2's normaliser / pre-tokeniser and the
+ByteLevel decoder, see :func:`vega_hf.models.vega.tokenization.train_tokenizer`) is trained in well under a second on
+the prompt template filled with a few driving instructions, and wrapped as a transformers
+``PreTrainedTokenizerFast``. The special tokens of architecture.md §5 get ids 0..6, the layout of
+``VegaConfig.tiny()`` / ``VegaConfig.small()``. The 7B model uses the real Qwen2.5 tokenizer instead.
+"""
+
+from __future__ import annotations
+
+from .configuration_vega import (
+    DEFAULT_INSTRUCTION,
+    PROMPT_TEMPLATE,
+    SPECIAL_TOKENS,
+    VegaConfig,
+)
+
+# Qwen2's pre-tokenizer split pattern (numbers one digit at a time, contractions, words, punctuation runs).
+_QWEN2_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|"
+                r"\s*[\r\n]+|\s+(?!\S)|\s+")
+
+# A few instructions in the style of the paper's annotations; training corpus of the offline tokenizer.
+SAMPLE_INSTRUCTIONS = (
+    DEFAULT_INSTRUCTION,
+    "Turn left at the next intersection.",
+    "Turn right and keep a safe distance.",
+    "Slow down and stop behind the car ahead.",
+    "Change to the left lane, then accelerate.",
+    "Keep the current lane and speed.",
+    "Go straight through the intersection.",
+    "Overtake the slow vehicle when it is safe.",
+)
+
+
+def offline_tokenizer(vocab_size: int = 320, instructions=SAMPLE_INSTRUCTIONS):
+    """Train the small BPE tokenizer on the prompt template + ``instructions`` (deterministic).
+
+    Args:
+        vocab_size: upper bound of the vocabulary (special tokens included); must not exceed the config's
+            ``vocab_size`` (320 for ``VegaConfig.tiny()``, 1024 for ``VegaConfig.small()``).
+        instructions: the instruction texts of the training corpus.
+    Returns:
+        a ``transformers.PreTrainedTokenizerFast`` with the markers at ids 0..6.
+    """
+    instructions = list(instructions)
+    if not instructions or not all(isinstance(t, str) and t.strip() for t in instructions):
+        raise ValueError("instructions: expected a non-empty list of non-empty strings")
+    if not isinstance(vocab_size, int) or vocab_size < 8:
+        raise ValueError(f"vocab_size: expected an integer >= 8, got {vocab_size!r}")
+    corpus = [PROMPT_TEMPLATE.format(instruction=i) for i in instructions] + instructions
+    return train_tokenizer(corpus * 2, vocab_size=vocab_size)
+
+
+def build_prompt(config: VegaConfig, instruction: str | None, future_index: int | None = None) -> str:
+    """The prompt text (architecture.md §5); ``future_index`` (0 = +0.5 s) is named only for
+    ``world_model="random_frame"``."""
+    if instruction is None or not instruction.strip():
+        instruction = config.default_instruction
+    text = config.prompt_template.format(instruction=instruction)
+    if config.world_model == "random_frame" and future_index is not None:
+        text += config.future_frame_template.format(step=future_index + 1)
+    return text
+
+
+def _truncate_text(tokenizer, text: str, max_tokens: int) -> tuple[str, bool]:
+    enc = tokenizer(text, add_special_tokens=False, return_offsets_mapping=True)
+    if len(enc["input_ids"]) <= max_tokens:
+        return text, False
+    return text[: enc["offset_mapping"][max_tokens - 1][1]], True
+
+
+def tokenize_prompt(config: VegaConfig, tokenizer, instruction: str | None,
+                    future_index: int | None = None) -> tuple[list[int], bool]:
+    """Token ids of the instruction block: ``[im_start] + prompt + [im_end]``.
+
+    The instruction is cut to ``config.max_instruction_tokens`` tokens (the whole prompt is then tokenized
+    as one string, as the release does). Returns ``(ids, truncated)``; callers warn when truncated.
+    """
+    truncated = False
+    if instruction is not None and instruction.strip():
+        instruction, truncated = _truncate_text(tokenizer, instruction, config.max_instruction_tokens)
+    ids = tokenizer(build_prompt(config, instruction, future_index), add_special_tokens=False)["input_ids"]
+    return [config.im_start_token_id, *ids, config.im_end_token_id], truncated
+
+
+def check_tokenizer(config: VegaConfig, tokenizer) -> None:
+    """Raise ``ValueError`` when the tokenizer's marker ids differ from the config's."""
+    bad = []
+    for name, token in SPECIAL_TOKENS.items():
+        want = getattr(config, f"{name}_token_id")
+        if want is None:
+            continue
+        got = tokenizer.convert_tokens_to_ids(token)
+        if got != want:
+            bad.append(f"{token}: tokenizer {got}, config {name}_token_id {want}")
+    if bad:
+        raise ValueError("tokenizer and config disagree on special tokens: " + "; ".join(bad))
+    if len(tokenizer) > config.vocab_size:
+        raise ValueError(f"tokenizer has {len(tokenizer)} tokens but config.vocab_size is {config.vocab_size}")
+
+
+def train_tokenizer(texts, vocab_size: int = 320):
+    """Train a small byte-level BPE tokenizer offline (Qwen2 normaliser / pre-tokeniser) on ``texts``.
+
+    The special tokens of :data:`SPECIAL_TOKENS` get ids 0..6 in that order, the layout of
+    ``VegaConfig.tiny()`` / ``VegaConfig.small()``. Returns a ``transformers.PreTrainedTokenizerFast``.
+    """
+    from tokenizers import (
+        Regex,
+        Tokenizer,
+        decoders,
+        models,
+        normalizers,
+        pre_tokenizers,
+        trainers,
+    )
+    from transformers import PreTrainedTokenizerFast
+
+    specials = list(SPECIAL_TOKENS.values())
+    tok = Tokenizer(models.BPE())
+    tok.normalizer = normalizers.NFC()
+    tok.pre_tokenizer = pre_tokenizers.Sequence([
+        pre_tokenizers.Split(Regex(_QWEN2_SPLIT), behavior="isolated"),
+        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+    ])
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=specials, show_progress=False,
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
+    tok.train_from_iterator(list(texts), trainer)
+    pad = SPECIAL_TOKENS["pad"]
+    return PreTrainedTokenizerFast(tokenizer_object=tok, eos_token=pad, pad_token=pad,
+                                   extra_special_tokens=[t for t in specials if t != pad])

@@ -1,0 +1,1 @@
+"""Pipelines of vega-hf (diffusers layout): ``pipelines.vega`` plans with a ``VegaModel``."""

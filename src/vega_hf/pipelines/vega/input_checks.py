@@ -1,0 +1,267 @@
+"""Input checking for :class:`~vega_hf.pipelines.vega.pipeline_vega.VegaPipeline`: every bad argument raises a ``ValueError``
+that names the argument and says what was expected, before any model work starts.
+
+Legend: B scenes, K history frames (``config.num_history_frames``, oldest first), N trajectories per scene,
+T = ``action_horizon`` steps, A = ``action_dim``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ...models.vega.configuration_vega import VegaConfig
+from ...models.vega.action_space import normalise
+from ...models.vega.image_processing import fit_size
+
+# "Wildly wrong" frame sizes: the model sees 16:9 CAM_F0 frames resized to a few hundred pixels.
+MIN_SIDE, MAX_SIDE = 16, 8192
+MIN_ASPECT, MAX_ASPECT = 0.5, 4.0  # width / height
+OUTPUT_TYPES = ("np", "pt", "pil", "latent")
+
+
+@dataclass
+class VegaRequest:
+    """A checked call: ``frames[b]`` the K frames of scene b; ``instructions[b]`` its text (None = the
+    config's default instruction); ``past_deltas`` (B, K-1, A) raw float64 past deltas or None."""
+
+    frames: list
+    instructions: list
+    past_deltas: torch.Tensor | None
+    scenes: list
+    config: VegaConfig
+
+    @property
+    def past_actions(self) -> torch.Tensor | None:
+        """(B, K-1, A) float32 normalised past deltas (what the model reads), or None."""
+        return None if self.past_deltas is None else normalise(self.past_deltas, self.config).float()
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.frames)
+
+    def latent_shape(self, config: VegaConfig) -> tuple[int, int, int]:
+        """(C, h, w) of one frame's VAE latent (all frames of a request share one size)."""
+        w, h = frame_size(self.frames[0][0], "images[0][0]")
+        vw, vh = fit_size(w, h, config.vae_image_max_size, config.vae_stride)
+        return config.latent_channels, vh // config.vae_downsample, vw // config.vae_downsample
+
+
+def _is_frame(x) -> bool:
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover
+        Image = None
+    if Image is not None and isinstance(x, Image.Image):
+        return True
+    return isinstance(x, (np.ndarray, torch.Tensor)) and x.ndim == 3
+
+
+def split_scenes(images) -> list:
+    """``images`` -> B lists of frames: one scene (a list of frames, a (K, H, W, 3) array or a (K, 3, H, W)
+    tensor) or a batch (a list of such, a (B, K, ...) array / tensor)."""
+    if isinstance(images, (np.ndarray, torch.Tensor)):
+        if images.ndim == 4:
+            return [list(images)]
+        if images.ndim == 5:
+            return [list(scene) for scene in images]
+        raise ValueError(f"images: an array / tensor must be (K, ...) for one scene or (B, K, ...) for a batch, "
+                         f"got {images.ndim} dimensions")
+    if not isinstance(images, (list, tuple)) or not images:
+        raise ValueError(f"images: expected a list of frames or a list of such lists, got {type(images).__name__}")
+    if all(_is_frame(x) for x in images):
+        return [list(images)]
+    scenes = []
+    for b, scene in enumerate(images):
+        if isinstance(scene, (np.ndarray, torch.Tensor)) and scene.ndim == 4:
+            scene = list(scene)
+        if not isinstance(scene, (list, tuple)):
+            raise ValueError(f"images[{b}]: expected the list of frames of one scene, got {type(scene).__name__}")
+        scenes.append(list(scene))
+    return scenes
+
+
+def frame_size(frame, where: str) -> tuple[int, int]:
+    """(width, height) of one frame after checking its type, mode and value range."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover
+        Image = None
+    if Image is not None and isinstance(frame, Image.Image):
+        if frame.mode != "RGB":
+            raise ValueError(f"{where}: expected an RGB image, got PIL mode {frame.mode!r} (use .convert('RGB'))")
+        return frame.size
+    if isinstance(frame, np.ndarray):
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise ValueError(f"{where}: expected a (H, W, 3) uint8 RGB array, got {frame.shape} {frame.dtype}")
+        return frame.shape[1], frame.shape[0]
+    if isinstance(frame, torch.Tensor):
+        if frame.ndim != 3 or frame.shape[0] != 3:
+            raise ValueError(f"{where}: expected a (3, H, W) RGB tensor, got shape {tuple(frame.shape)}")
+        if frame.dtype != torch.uint8:
+            if not frame.is_floating_point() or not torch.isfinite(frame).all() or frame.min() < 0 or frame.max() > 1:
+                raise ValueError(f"{where}: a float tensor frame must hold finite values in [0, 1]")
+        return frame.shape[2], frame.shape[1]
+    raise ValueError(f"{where}: expected a PIL image, numpy array or torch tensor, got {type(frame).__name__}")
+
+
+def check_frames(scenes: list, config: VegaConfig) -> None:
+    """K frames per scene, all of one size that is neither tiny nor absurdly shaped."""
+    k = config.num_history_frames
+    sizes = set()
+    for b, frames in enumerate(scenes):
+        if len(frames) != k:
+            raise ValueError(f"images[{b}]: expected {k} history frames (oldest first, 2 Hz), got {len(frames)}")
+        for i, frame in enumerate(frames):
+            w, h = frame_size(frame, f"images[{b}][{i}]")
+            if min(w, h) < MIN_SIDE or max(w, h) > MAX_SIDE or not MIN_ASPECT <= w / h <= MAX_ASPECT:
+                raise ValueError(f"images[{b}][{i}]: size {w}x{h} is not a camera frame (expected sides in "
+                                 f"[{MIN_SIDE}, {MAX_SIDE}] px and width / height in [{MIN_ASPECT}, {MAX_ASPECT}]; "
+                                 "CAM_F0 is 1920x1080)")
+            sizes.add((w, h))
+    if len(sizes) > 1:
+        raise ValueError(f"images: all frames of a call must have one size, got {sorted(sizes)}")
+
+
+def check_instructions(instruction, batch_size: int) -> list:
+    """A string (every scene), a list of B strings, or None (the default instruction)."""
+    if instruction is None:
+        return [None] * batch_size
+    if isinstance(instruction, str):
+        instruction = [instruction] * batch_size
+    if not isinstance(instruction, (list, tuple)):
+        raise ValueError(f"instruction: expected a string or a list of strings, got {type(instruction).__name__}")
+    if len(instruction) != batch_size:
+        raise ValueError(f"instruction: got {len(instruction)} instructions for {batch_size} scenes")
+    for b, text in enumerate(instruction):
+        if not isinstance(text, str):
+            raise ValueError(f"instruction[{b}]: expected a string, got {type(text).__name__}")
+        if not text.strip():
+            raise ValueError(f"instruction[{b}]: expected a non-empty instruction (pass None for the default)")
+    return list(instruction)
+
+
+def check_past_actions(past_actions, config: VegaConfig, batch_size: int) -> torch.Tensor | None:
+    """Raw past deltas (m, m, rad per 0.5 s step, each in the frame of the previous pose; oldest first):
+    (B, K-1, A), or (K-1, A) for one scene -> float64 (B, K-1, A), still raw."""
+    shape = (config.num_history_frames - 1, config.action_dim)
+    if config.history_actions == "none":
+        if past_actions is not None:
+            raise ValueError("past_actions: this model was trained without past actions "
+                             "(config.history_actions='none'); pass None")
+        return None
+    if past_actions is None:
+        raise ValueError(f"past_actions: required with config.history_actions='interleave': {shape} raw deltas "
+                         "per scene")
+    try:
+        raw = past_actions.detach().cpu().double().numpy() if isinstance(past_actions, torch.Tensor) else past_actions
+        x = torch.as_tensor(np.asarray(raw, dtype=np.float64))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"past_actions: expected an array of numbers of shape {shape} per scene ({err})") from None
+    if x.shape == shape:
+        x = x[None]
+    if tuple(x.shape) != (batch_size, *shape):
+        raise ValueError(f"past_actions: expected shape {(batch_size, *shape)}, got {tuple(x.shape)}")
+    if not torch.isfinite(x).all():
+        raise ValueError("past_actions: expected finite values")
+    return x
+
+
+def check_scale(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 1:
+        raise ValueError(f"{name}: expected a finite guidance scale >= 1, got {value!r}")
+    return float(value)
+
+
+def check_steps(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+        raise ValueError(f"{name}: expected an integer >= 2 (grid points, t = 1 ... 0), got {value!r}")
+    return value
+
+
+def check_positive(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def check_generator(generator, batch_size: int) -> None:
+    if isinstance(generator, (list, tuple)):
+        if len(generator) != batch_size or not all(isinstance(g, torch.Generator) for g in generator):
+            raise ValueError(f"generator: a list must hold one torch.Generator per scene ({batch_size}), "
+                             f"got {len(generator)} items")
+    elif generator is not None and not isinstance(generator, torch.Generator):
+        raise ValueError(f"generator: expected a torch.Generator, a list of them or None, got "
+                         f"{type(generator).__name__}")
+
+
+def check_noise(name: str, value, shape: tuple) -> torch.Tensor | None:
+    """Optional initial noise of exactly ``shape`` (a leading B * N is accepted for (B, N, ...))."""
+    if value is None:
+        return None
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor of shape {shape}, got {type(value).__name__}")
+    if tuple(value.shape) != shape:
+        flat = (shape[0] * shape[1], *shape[2:]) if len(shape) == 4 and name == "latents" else None
+        if tuple(value.shape) != flat:
+            raise ValueError(f"{name}: expected shape {shape}, got {tuple(value.shape)}")
+        value = value.reshape(shape)
+    if not torch.isfinite(value).all():
+        raise ValueError(f"{name}: expected finite values")
+    return value.float()
+
+
+def check_request(config: VegaConfig, images, instruction, past_actions, scenes) -> VegaRequest:
+    """Check the per-scene inputs and bring them to per-scene lists (see :class:`VegaRequest`)."""
+    frames = split_scenes(images)
+    check_frames(frames, config)
+    b = len(frames)
+    texts = check_instructions(instruction, b)
+    past = check_past_actions(past_actions, config, b)
+    if scenes is None:
+        scenes = [None] * b
+    elif not isinstance(scenes, (list, tuple)) or len(scenes) != b:
+        raise ValueError(f"scenes: expected a list with one entry per scene ({b})")
+    return VegaRequest(frames=frames, instructions=texts, past_deltas=past, scenes=list(scenes), config=config)
+
+
+# The planning settings of a call when neither the call nor the pipeline folder names them: the paper's
+# (architecture.md §8) and one plan per scene. A folder may override any of them (``sampling`` in its
+# model_index.json, e.g. settings tuned for a small model on a validation split); a call overrides both.
+PAPER_SAMPLING = {"num_inference_steps": 20, "timestep_shift": 3.0, "text_guidance_scale": 4.0,
+                  "image_guidance_scale": 2.0, "num_trajectories": 1, "select": None}
+SELECT_NAMES = ("medoid",)  # built-in choices of ``select`` that can be stored in a folder (JSON)
+
+
+def check_num_trajectories(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+    return value
+
+
+def check_select(value):
+    if value is not None and not callable(value) and value not in SELECT_NAMES:
+        raise ValueError(f"select: expected a callable select(scene, plans) -> index, one of {list(SELECT_NAMES)} "
+                         f"or None, got {value!r}")
+    return value
+
+
+def check_sampling(sampling) -> dict:
+    """Validate a pipeline's stored planning defaults: a dict over keys of :data:`PAPER_SAMPLING` (None = {})."""
+    if sampling is None:
+        return {}
+    if not isinstance(sampling, dict):
+        raise ValueError(f"sampling: expected a dict of planning defaults, got {type(sampling).__name__}")
+    unknown = sorted(set(sampling) - set(PAPER_SAMPLING))
+    if unknown:
+        raise ValueError(f"sampling: unknown keys {unknown}; expected a subset of {sorted(PAPER_SAMPLING)}")
+    checks = {"num_inference_steps": check_steps, "timestep_shift": check_positive,
+              "text_guidance_scale": check_scale, "image_guidance_scale": check_scale,
+              "num_trajectories": check_num_trajectories}
+    if sampling.get("select") not in (None, *SELECT_NAMES):  # a folder (JSON) can only name a built-in
+        raise ValueError(f"sampling['select']: expected one of {list(SELECT_NAMES)} or None, "
+                         f"got {sampling['select']!r}")
+    return {k: v if k == "select" else checks[k](f"sampling['{k}']", v) for k, v in sampling.items()}

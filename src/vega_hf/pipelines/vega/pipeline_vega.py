@@ -1,0 +1,364 @@
+"""VegaPipeline: instruction-conditioned planning (and optional future-image generation) with a cached prefix.
+
+A diffusers ``DiffusionPipeline`` over four components: ``model`` (:class:`~vega_hf.models.vega.modeling_vega.VegaModel`),
+``vae`` (diffusers ``AutoencoderKL``, FLUX layout), ``scheduler`` (``FlowMatchEulerDiscreteScheduler``; its
+config is used, its shift is set per call) and ``tokenizer`` (transformers).
+
+One call (architecture.md §8), B scenes, N trajectories per scene, T = 8 steps:
+  1. every history frame is resized once and goes through the VAE once (posterior mean by default);
+  2. each scene's prefix (history + instruction) is prefilled once: one copy of the history shared by the
+     cond / no-text contexts, plus the text-only no-image sequence (:mod:`vega_hf.pipelines.vega.prefix_cache`);
+  3. Euler on the shifted grid (t = 1 is noise), each step ONE forward of the B x contexts x N noisy action
+     blocks against the cache, nested CFG with per-token renorm (:mod:`vega_hf.pipelines.vega.guidance`);
+  4. best-of-N: ``select(scene, plans) -> index`` per scene, or ``select="medoid"`` (the consensus plan,
+     :func:`~vega_hf.pipelines.vega.guidance.medoid_index`); plan 0 without ``select``;
+  5. optionally the future image: the chosen clean plan is appended to the cached contexts (one forward), then
+     a second Euler loop runs only the image tokens of the cond / no-text / no-image / no-action contexts.
+     The release does not document its image CFG; the nesting, the global renorm and the defaults (50 points,
+     shift 3, scales 4 / 2 / 2) follow BAGEL's image generation and are this project's choice.
+
+Planning settings a call leaves out come from the folder's ``sampling`` (model_index.json; e.g. settings
+tuned for a small model on a validation split), then from the paper (:data:`~vega_hf.pipelines.vega.input_checks.PAPER_SAMPLING`).
+
+Outputs: trajectories (B, N, T, 3) poses (x, y, heading) in the current ego frame (metres, radians);
+actions: the same plans as normalised per-step deltas.
+"""
+
+from __future__ import annotations
+
+import operator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from diffusers import AutoencoderKL, DiffusionPipeline, FlowMatchEulerDiscreteScheduler
+from diffusers.image_processor import VaeImageProcessor
+from diffusers.utils import BaseOutput, logging
+from diffusers.utils.torch_utils import randn_tensor
+
+from ...models.vega.modeling_vega import VegaModel
+from .folder import FolderFormatMixin
+from .guidance import guide_actions, guide_image, make_scheduler, medoid_index
+from .input_checks import (OUTPUT_TYPES, PAPER_SAMPLING, check_generator, check_noise, check_num_trajectories,
+                           check_positive, check_request, check_sampling, check_scale, check_select, check_steps)
+from .prefix_cache import CachedEvaluator, build_prefix, scene_sequences
+from ...models.vega.action_space import actions_to_plan
+from ...models.vega.image_processing import patchify, preprocess_frames, unpatchify, vae_decode, vae_encode
+from ...models.vega.packing import pack
+from ...models.vega.sequence import clean_action_block, noisy_action_block, noisy_image_block
+from ...models.vega.tokenization import check_tokenizer
+
+logger = logging.get_logger(__name__)
+
+
+def _medoid_select(scene, plans) -> int:
+    """``select="medoid"``: the consensus plan of the scene's N (``medoid_index``)."""
+    return medoid_index(plans)
+
+@dataclass
+class VegaPipelineOutput(BaseOutput):
+    """Output of :class:`VegaPipeline`.
+
+    Attributes:
+        trajectories: (B, N, T, 3) poses (x m, y m, heading rad) in the current ego frame, 0.5 s apart
+            (numpy float64; torch float32 for ``output_type`` "pt" / "latent").
+        actions: (B, N, T, 3) the same plans as normalised per-step deltas (the model's action space: offsets
+            from ``config.action_prior``, see :func:`vega_hf.models.vega.action_space.plan_to_actions`).
+        selected_index: (B,) the plan ``select`` chose per scene (0 without ``select``); the future image
+            continues that plan.
+        future_images: with ``generate_future_image``: the predicted front image at the world-model frame
+            (``config.world_model``; plan end by default) - list of PIL, (B, H, W, 3) numpy / (B, 3, H, W)
+            torch in [0, 1], or (B, C, h, w) model latents for ``output_type="latent"``.
+    """
+
+    trajectories: np.ndarray | torch.Tensor
+    actions: np.ndarray | torch.Tensor
+    selected_index: np.ndarray | torch.Tensor
+    future_images: list | np.ndarray | torch.Tensor | None = None
+
+
+class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
+    """Plan a driving trajectory (and optionally imagine the future front image) from 4 front-camera frames
+    and an instruction. See the module docstring for the algorithm and :meth:`__call__` for the arguments."""
+
+    model_cpu_offload_seq = "model->vae"
+    _optional_components = []
+
+    def __init__(self, model: VegaModel, vae: AutoencoderKL, scheduler: FlowMatchEulerDiscreteScheduler, tokenizer,
+                 sampling: dict | None = None):
+        super().__init__()
+        self.register_modules(model=model, vae=vae, scheduler=scheduler, tokenizer=tokenizer)
+        # Planning defaults of this folder (saved in model_index.json): keys of PAPER_SAMPLING.
+        self.register_to_config(sampling=check_sampling(sampling))
+        config = model.config
+        check_tokenizer(config, tokenizer)
+        factor = 2 ** (len(vae.config.block_out_channels) - 1)
+        if vae.config.latent_channels != config.latent_channels or factor != config.vae_downsample:
+            raise ValueError(f"vae: expected {config.latent_channels} latent channels and {config.vae_downsample}x "
+                             f"downsampling (model config), got {vae.config.latent_channels} and {factor}x")
+        self.image_processor = VaeImageProcessor(vae_scale_factor=factor)
+
+    @property
+    def sampling_defaults(self) -> dict:
+        """The planning settings a call gets when it names none: the folder's ``sampling`` over the paper's."""
+        return {**PAPER_SAMPLING, **(self.config.get("sampling") or {})}
+
+    # ------------------------------------------------------------------------------------------------ stages
+    def encode_history(self, frames: list, sample: bool = False, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Resize every frame once (VAE and ViT sizes) and VAE-encode all of them in one batch.
+
+        Args:
+            frames: B lists of K frames (checked by :func:`~vega_hf.pipelines.vega.input_checks.check_request`).
+            sample: sample the VAE posterior (as the release does) instead of taking its mean.
+        Returns:
+            latents (B, K, C, h, w) model latents ``scale * (z - shift)`` and ViT pixels (B, K, 3, H, W) in
+            [-1, 1], float32 on the CPU (where sequences are packed).
+        """
+        config, vae = self.model.config, self.vae
+        vae_px, vit_px = (torch.stack(x) for x in zip(*[preprocess_frames(f, config) for f in frames]))
+        b, k = vae_px.shape[:2]
+        if sample and isinstance(generator, (list, tuple)):  # one generator per scene
+            lat = torch.stack([vae_encode(vae, vae_px[i].to(vae.device), True, generator[i]) for i in range(b)])
+        else:
+            lat = vae_encode(vae, vae_px.flatten(0, 1).to(vae.device), sample, generator).unflatten(0, (b, k))
+        return lat.float().cpu(), vit_px
+
+    def prepare_prefix(self, request, latents, pixels, contexts, future_index=None, use_kv_cache: bool = True):
+        """Build and prefill the prefix of every scene (warning when an instruction is truncated).
+
+        Returns (evaluator, context table) of :func:`vega_hf.pipelines.vega.prefix_cache.build_prefix`.
+        """
+        config = self.model.config
+        scenes, past_actions = [], request.past_actions  # normalised once for the whole batch
+        for b in range(request.batch_size):
+            past = None if past_actions is None else past_actions[b]
+            seqs, truncated = scene_sequences(config, self.tokenizer, latents=latents[b], pixels=pixels[b],
+                                              instruction=request.instructions[b], past_actions=past,
+                                              future_index=future_index, no_image="no_image" in contexts)
+            if truncated:
+                logger.warning(f"instruction[{b}] is longer than config.max_instruction_tokens="
+                               f"{config.max_instruction_tokens} tokens and was truncated to that length")
+            scenes.append(seqs)
+        return build_prefix(self.model, scenes, contexts, use_cache=use_kv_cache)
+
+    def _place(self, evaluator, chunk):
+        # The cached path keeps its chunk on the model's device for the whole loop; the reference joins it
+        # with the CPU prefix every step.
+        return chunk.to(self.model.device) if isinstance(evaluator, CachedEvaluator) else chunk
+
+    def sample_actions(self, evaluator, table, noise, contexts, num_inference_steps, timestep_shift,
+                       text_scale, image_scale) -> torch.Tensor:
+        """Denoise the (B, N, T, A) action noise against the prefix; returns the normalised plans x0."""
+        config = self.model.config
+        b, n, t, a = noise.shape
+        c = len(contexts)
+        sched = make_scheduler(self.scheduler, num_inference_steps, timestep_shift, device=noise.device)
+        rep = lambda x: x[:, None].expand(b, c, n, t, a).reshape(b * c * n, t, a)  # noqa: E731  (scene, ctx, traj)
+        ids = [i for i in table.ids(contexts) for _ in range(n)]
+        x = noise
+        chunk = pack([[noisy_action_block(config, xi, float(sched.sigmas[0]))] for xi in rep(x).cpu()], config,
+                     prefix=evaluator.state, contexts=ids)
+        chunk = self._place(evaluator, chunk)
+        with self.progress_bar(total=num_inference_steps - 1) as bar:
+            for i in range(num_inference_steps - 1):
+                v = evaluator.velocities(chunk).action.to(x.device).reshape(b, c, n, t, a)
+                parts = dict(zip(contexts, v.unbind(1)))
+                v = guide_actions(parts["cond"], parts.get("no_text"), parts.get("no_image"), text_scale, image_scale)
+                x = sched.step(v, sched.timesteps[i], x).prev_sample
+                if i < num_inference_steps - 2:
+                    chunk = chunk.with_noisy_actions(rep(x), float(sched.sigmas[i + 1]))
+                bar.update()
+        return x
+
+    def sample_future_image(self, evaluator, table, plans, noise, num_inference_steps, timestep_shift,
+                            text_scale, image_scale, action_scale) -> torch.Tensor:
+        """Denoise the (B, C, h, w) future-image noise after the clean ``plans`` (B, T, A); returns latents."""
+        config = self.model.config
+        b = noise.shape[0]
+        with_plan = ["cond"] + (["no_text"] if text_scale > 1 else []) + (["no_image"] if image_scale > 1 else [])
+        names = with_plan + (["no_action"] if action_scale > 1 else [])
+        # Append the clean plan to each context that conditions on it: one forward, new contexts base + i.
+        plans = plans.float().cpu()
+        clean = pack([[clean_action_block(config, plans[i])] for i in range(b) for _ in with_plan], config,
+                     prefix=evaluator.state, contexts=table.ids(with_plan))
+        base = evaluator.state.num_contexts
+        ext = evaluator.extend(self._place(evaluator, clean))
+        tokens = torch.stack([patchify(z, config.latent_patch_size)[0] for z in noise.cpu()])  # (B, n_tok, D)
+        grid = patchify(noise[0].cpu(), config.latent_patch_size)[1]
+        n_tok, d = tokens.shape[1:]
+        sched = make_scheduler(self.scheduler, num_inference_steps, timestep_shift, device=noise.device)
+        t0, seqs, ids = float(sched.sigmas[0]), [], []
+        for i in range(b):
+            for j, name in enumerate(names):
+                block = noisy_image_block(config, noise[i].cpu(), t0)
+                if name == "no_action":  # training drops the clean plan but keeps its RoPE id: image at r + 1
+                    seqs.append([clean_action_block(config, plans[i], dropped=True), block])
+                    ids.append(table.index[i]["cond"])
+                else:
+                    seqs.append([block])
+                    ids.append(base + i * len(with_plan) + j)
+        chunk = self._place(ext, pack(seqs, config, prefix=ext.state, contexts=ids))
+        x = tokens.to(noise.device)
+        rep = lambda x: x[:, None].expand(b, len(names), n_tok, d).reshape(-1, d)  # noqa: E731
+        with self.progress_bar(total=num_inference_steps - 1) as bar:
+            for i in range(num_inference_steps - 1):
+                v = ext.velocities(chunk).image.to(x.device).reshape(b, len(names), n_tok, d)
+                parts = dict(zip(names, v.unbind(1)))
+                v = guide_image(parts["cond"], parts.get("no_text"), parts.get("no_image"), parts.get("no_action"),
+                                text_scale, image_scale, action_scale)
+                x = sched.step(v, sched.timesteps[i], x).prev_sample
+                if i < num_inference_steps - 2:
+                    chunk = chunk.with_noisy_latents(rep(x), float(sched.sigmas[i + 1]))
+                bar.update()
+        c = config.latent_channels
+        return torch.stack([unpatchify(xi, grid, config.latent_patch_size, c) for xi in x])
+
+    # -------------------------------------------------------------------------------------------------- call
+    @torch.no_grad()
+    def __call__(self, images, instruction=None, num_inference_steps: int | None = None,
+                 timestep_shift: float | None = None, text_guidance_scale: float | None = None,
+                 image_guidance_scale: float | None = None, num_trajectories: int | None = None,
+                 past_actions=None, generate_future_image: bool = False, generator=None, latents=None,
+                 output_type: str = "np", select=None, scenes=None, future_image_latents=None,
+                 future_num_inference_steps: int = 50, future_timestep_shift: float = 3.0,
+                 future_text_guidance_scale: float = 4.0, future_image_guidance_scale: float = 2.0,
+                 future_action_guidance_scale: float = 2.0, future_frame_index: int | None = None,
+                 sample_history_latents: bool = False, use_kv_cache: bool = True, return_dict: bool = True):
+        """Plan B scenes.
+
+        Args:
+            images: the K = ``config.num_history_frames`` front-camera frames of one scene, oldest first
+                (t = -1.5, -1.0, -0.5, 0 s): PIL RGB images, (H, W, 3) uint8 arrays or (3, H, W) tensors
+                (uint8 or float in [0, 1]), as a list or one (K, ...) array; or a batch: a list of such
+                lists / a (B, K, ...) array. All frames of a call must have one size.
+            instruction: a string (every scene), a list of B strings, or None (the default instruction).
+                Longer than ``config.max_instruction_tokens`` tokens: truncated, with a warning.
+            num_inference_steps / timestep_shift: points of the shifted action grid (>= 2; N - 1 model
+                evaluations) and its shift s > 0 (20 and 3 in the paper).
+            text_guidance_scale / image_guidance_scale: nested action CFG (>= 1; 1 switches a stage off; 4 and
+                2 in the paper).
+            num_trajectories: N plans per scene from independent noise, sharing one prefix (1).
+                These five and ``select``, when None, take the folder's ``sampling`` value, else the paper's
+                (:attr:`sampling_defaults`).
+            past_actions: with ``config.history_actions="interleave"``: raw past deltas (B, K-1, 3) (or
+                (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose.
+            generate_future_image: also generate the world-model frame after the chosen plan.
+            generator: a torch.Generator or one per scene (draw order: history posterior when sampled,
+                action noise, future-image noise).
+            latents: initial action noise (B, N, T, A) (or (B * N, T, A)), t = 1.
+            output_type: "np", "pt", "pil" (images as PIL) or "latent" (future image as model latents).
+            select: ``select(scene, plans) -> int`` per scene; ``plans`` (N, T, 3) numpy poses; ``scene`` is
+                ``scenes[b]`` or {"index", "instruction", "images"}. Or "medoid": the plan closest on average
+                to the other N - 1 (:func:`~vega_hf.pipelines.vega.guidance.medoid_index`).
+            scenes: optional per-scene objects handed to ``select`` (e.g. a SceneGeometry for a scorer).
+            future_image_latents: initial future-image noise (B, C, h, w) at the history latent size.
+            future_num_inference_steps / future_timestep_shift: the image grid (50 points, shift 3).
+            future_text/image/action_guidance_scale: nested CFG of the image (>= 1).
+            future_frame_index: only for ``world_model="random_frame"``: the step (0 = +0.5 s) the prompt
+                names (default: the plan end).
+            sample_history_latents: sample the VAE posterior of the history frames (default: its mean).
+            use_kv_cache: False runs the no-cache reference (every token recomputed each step; tests and
+                benchmarks only).
+            return_dict: False returns (trajectories, actions, selected_index, future_images).
+        """
+        config, defaults = self.model.config, self.sampling_defaults
+        pick = lambda value, key: defaults[key] if value is None else value  # noqa: E731
+        num_inference_steps = check_steps("num_inference_steps", pick(num_inference_steps, "num_inference_steps"))
+        timestep_shift = check_positive("timestep_shift", pick(timestep_shift, "timestep_shift"))
+        s_text = check_scale("text_guidance_scale", pick(text_guidance_scale, "text_guidance_scale"))
+        s_img = check_scale("image_guidance_scale", pick(image_guidance_scale, "image_guidance_scale"))
+        num_trajectories = check_num_trajectories("num_trajectories", pick(num_trajectories, "num_trajectories"))
+        select = check_select(pick(select, "select"))
+        if select == "medoid":  # the built-in by name goes through the same per-scene path as any callable
+            select = _medoid_select
+        if output_type not in OUTPUT_TYPES:
+            raise ValueError(f"output_type: expected one of {list(OUTPUT_TYPES)}, got {output_type!r}")
+        if generate_future_image:
+            if config.world_model == "none":
+                raise ValueError("generate_future_image: this model has no world model (config.world_model='none')")
+            future_num_inference_steps = check_steps("future_num_inference_steps", future_num_inference_steps)
+            future_timestep_shift = check_positive("future_timestep_shift", future_timestep_shift)
+            f_scales = [check_scale(f"future_{k}_guidance_scale", v) for k, v in (
+                ("text", future_text_guidance_scale), ("image", future_image_guidance_scale),
+                ("action", future_action_guidance_scale))]
+        future_index = self._future_index(future_frame_index)
+        request = check_request(config, images, instruction, past_actions, scenes)
+        b, n, t, a = request.batch_size, num_trajectories, config.action_horizon, config.action_dim
+        check_generator(generator, b)
+        latents = check_noise("latents", latents, (b, n, t, a))
+        future_shape = (b, *request.latent_shape(config))
+        future_image_latents = check_noise("future_image_latents", future_image_latents, future_shape)
+
+        # 1-2. History through the VAE once, prefix of every context prefilled once.
+        hist_latents, hist_pixels = self.encode_history(request.frames, sample_history_latents, generator)
+        act_ctx = ["cond"] + (["no_text"] if s_text > 1 else []) + (["no_image"] if s_img > 1 else [])
+        needed = set(act_ctx)
+        if generate_future_image:
+            needed |= {name for name, s in zip(("no_text", "no_image"), f_scales[:2]) if s > 1}
+        evaluator, table = self.prepare_prefix(request, hist_latents, hist_pixels, needed, future_index, use_kv_cache)
+
+        # 3. Actions.
+        device = self._execution_device
+        if latents is None:
+            latents = randn_tensor((b, n, t, a), generator=generator, device=device, dtype=torch.float32)
+        actions = self.sample_actions(evaluator, table, latents.to(device), [c for c in table.names if c in act_ctx],
+                                      num_inference_steps, timestep_shift, s_text, s_img).float().cpu()
+        past = None if request.past_deltas is None else request.past_deltas[:, None]  # (B, 1, K-1, A): per plan
+        trajectories = actions_to_plan(actions.double(), config, past)
+
+        # 4. Best-of-N.
+        selected = torch.zeros(b, dtype=torch.long)
+        if select is not None:
+            for i in range(b):
+                scene = request.scenes[i] if request.scenes[i] is not None else {
+                    "index": i, "instruction": request.instructions[i] or config.default_instruction,
+                    "images": request.frames[i]}
+                selected[i] = _check_index(select(scene, trajectories[i].numpy()), n)
+
+        # 5. Future image after the chosen plan, reusing the cached prefix.
+        future = None
+        if generate_future_image:
+            noise = future_image_latents
+            if noise is None:
+                noise = randn_tensor(future_shape, generator=generator, device=device, dtype=torch.float32)
+            chosen = actions[torch.arange(b), selected]
+            future = self.sample_future_image(evaluator, table, chosen, noise.to(device), future_num_inference_steps,
+                                              future_timestep_shift, *f_scales)
+            if output_type != "latent":
+                pixels = vae_decode(self.vae, future.to(self.vae.device)).float()
+                future = self.image_processor.postprocess(pixels, output_type=output_type)
+        self.maybe_free_model_hooks()
+
+        if output_type in ("np", "pil"):
+            trajectories, actions, selected = trajectories.numpy(), actions.numpy(), selected.numpy()
+        else:
+            trajectories = trajectories.float()
+        if not return_dict:
+            return trajectories, actions, selected, future
+        return VegaPipelineOutput(trajectories=trajectories, actions=actions, selected_index=selected,
+                                  future_images=future)
+
+    def _future_index(self, future_frame_index):
+        """The future step named in the prompt (``world_model="random_frame"`` only; else fixed or None)."""
+        config = self.model.config
+        if future_frame_index is None:
+            return config.action_horizon - 1 if config.world_model == "random_frame" else None
+        if isinstance(future_frame_index, bool) or not isinstance(future_frame_index, int) or not (
+                0 <= future_frame_index < config.action_horizon):
+            raise ValueError(f"future_frame_index: expected an integer in [0, {config.action_horizon}), "
+                             f"got {future_frame_index!r}")
+        if config.world_model != "random_frame":
+            raise ValueError(f"future_frame_index: only used with config.world_model='random_frame' (this model "
+                             f"predicts {config.world_model!r}); pass None")
+        return future_frame_index
+
+
+def _check_index(value, n: int) -> int:
+    try:
+        index = operator.index(value)
+    except TypeError:
+        raise ValueError(f"select: must return an integer plan index, got {type(value).__name__}") from None
+    if not 0 <= index < n:
+        raise ValueError(f"select: returned index {index}, expected 0 <= index < num_trajectories={n}")
+    return index
+

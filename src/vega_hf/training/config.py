@@ -1,0 +1,366 @@
+"""The training recipe's configuration: YAML files -> :class:`TrainConfig` (typed sections, validated).
+
+A recipe YAML has the sections below (every key optional; defaults = the paper's run, architecture.md §7)::
+
+    base: sim_tiny.yaml          # optional: a YAML this one extends (path relative to this file)
+    model:      {preset, pretrained, config: {VegaConfig overrides}, attn_implementation,
+                 activation_checkpointing}
+    tokenizer:  {path | offline_vocab_size}
+    vae:        {path, subfolder | random: {AutoencoderKL kwargs}}
+    data:       {source: sim | instructscene | disk, split, sim_config, sim_overrides, instructscene, path,
+                 cache_dir, max_examples, precompute_latents, vae_sample, num_proc}
+    training:   {seed, max_steps, batch_size, gradient_accumulation_steps, log_every, checkpoint_every,
+                 keep_checkpoints, output_dir, resume, mixed_precision}
+    optim:      {lr, betas, eps, weight_decay, max_grad_norm}
+    schedule:   {name, warmup_steps}
+    ema:        {enabled, decay, update_every}
+    lora:       {enabled, r, alpha, dropout, experts, modules, modules_to_save}
+    export:     {enabled, dir, model_card, scheduler_shift, name, notes}
+
+A section's dict is merged key by key over its base; ``model.config`` and the other free-form dicts are merged
+recursively. Command-line overrides use dotted keys with YAML values: ``training.max_steps=2``,
+``optim.betas=[0.9,0.99]``, ``model.config.world_model=none``. Unknown keys raise ``ValueError`` naming them.
+
+Batch terms: ``training.batch_size`` is the number of samples per process per optimiser step;
+``gradient_accumulation_steps`` splits it into that many forward passes (each packs
+``batch_size / gradient_accumulation_steps`` samples into one sequence). The global batch is
+``batch_size x num_processes``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+PRESETS = ("tiny", "small", "vega_7b")
+DATA_SOURCES = ("sim", "instructscene", "disk")
+SCHEDULES = ("constant_with_warmup", "cosine", "linear")
+RESUME = ("auto", "none")
+EXPERTS = ("und", "gen", "act")
+LORA_MODULES = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+@dataclass
+class ModelSection:
+    preset: str = "vega_7b"  # VegaConfig.<preset>() when `pretrained` is not given
+    pretrained: str | None = None  # a VegaModel folder, or a VegaPipeline folder (its model/ is used)
+    config: dict = field(default_factory=dict)  # VegaConfig keyword overrides (ablation switches, widths)
+    attn_implementation: str = "sdpa"  # flex_attention has no backward on CPU (torch 2.13)
+    activation_checkpointing: bool = False
+
+    def validate(self):
+        if self.pretrained is None and self.preset not in PRESETS:
+            raise ValueError(f"model.preset must be one of {list(PRESETS)} (or give model.pretrained), got {self.preset!r}")
+        if self.attn_implementation not in ("eager", "sdpa", "flex_attention"):
+            raise ValueError(f"model.attn_implementation must be eager, sdpa or flex_attention, got "
+                             f"{self.attn_implementation!r}")
+
+
+@dataclass
+class TokenizerSection:
+    path: str | None = None  # tokenizer folder (tokenizer.json ...); default: <model.pretrained>/tokenizer
+    offline_vocab_size: int | None = None  # or: train vega_hf.models.vega.tokenization.offline_tokenizer (tests, smoke runs)
+
+    def validate(self):
+        if self.offline_vocab_size is not None and self.offline_vocab_size < 8:
+            raise ValueError(f"tokenizer.offline_vocab_size must be >= 8, got {self.offline_vocab_size}")
+
+
+@dataclass
+class VaeSection:
+    path: str | None = None  # diffusers AutoencoderKL folder; default: <model.pretrained>/vae
+    subfolder: str | None = None
+    random: dict | None = None  # AutoencoderKL kwargs for a randomly initialised VAE (tests, smoke runs only)
+
+
+@dataclass
+class DataSection:
+    source: str = "sim"
+    split: str = "train"
+    sim_config: str = "default"  # InstructSceneSim builder config
+    sim_overrides: dict = field(default_factory=dict)  # InstructSceneSimConfig fields (num_train_scenes, ...)
+    instructscene: dict = field(default_factory=dict)  # InstructScene builder kwargs (config_name, data_dir, ...)
+    path: str | None = None  # data.source=disk: a datasets.save_to_disk folder
+    cache_dir: str | None = None  # datasets cache (default: HF_HOME's)
+    max_examples: int | None = None
+    precompute_latents: bool = True  # VAE-encode every needed frame once before training (frozen VAE)
+    vae_sample: bool = False  # sample the VAE posterior (release) instead of its mean; needs on-the-fly encoding
+    num_proc: int | None = None  # processes for building the dataset
+    # Repeat every row whose stored speed label is a key this many times per epoch ({stay_stopped: 3}): a
+    # rarer class gets more gradient without changing the data. Integers >= 1; labels of SPEED_LABELS.
+    oversample: dict = field(default_factory=dict)
+
+    def validate(self):
+        from ..data.schema import SPEED_LABELS
+
+        if self.source not in DATA_SOURCES:
+            raise ValueError(f"data.source must be one of {list(DATA_SOURCES)}, got {self.source!r}")
+        if self.source == "disk" and not self.path:
+            raise ValueError("data.path is required with data.source=disk")
+        if self.vae_sample and self.precompute_latents:
+            raise ValueError("data.vae_sample=true samples a new posterior draw every step: set "
+                             "data.precompute_latents=false")
+        if self.max_examples is not None and self.max_examples < 1:
+            raise ValueError(f"data.max_examples must be >= 1, got {self.max_examples}")
+        for label, factor in self.oversample.items():
+            if label not in SPEED_LABELS:
+                raise ValueError(f"data.oversample: keys must be speed labels {list(SPEED_LABELS)}, got {label!r}")
+            if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+                raise ValueError(f"data.oversample.{label} must be an integer >= 1, got {factor!r}")
+
+
+@dataclass
+class TrainingSection:
+    seed: int = 0
+    max_steps: int = 200_000
+    batch_size: int = 1  # samples per process per optimiser step (paper: 1 per GPU on 8 GPUs)
+    gradient_accumulation_steps: int = 1  # forward passes per optimiser step (batch_size is split across them)
+    log_every: int = 10
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 2
+    output_dir: str = "outputs/finetune"
+    resume: str = "auto"  # auto: the latest checkpoint in output_dir if any; none; or a checkpoint folder
+    mixed_precision: str | None = None  # None: the launcher's setting (accelerate config / --mixed_precision)
+
+    def validate(self):
+        for name in ("max_steps", "batch_size", "gradient_accumulation_steps", "log_every", "checkpoint_every",
+                     "keep_checkpoints"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"training.{name} must be a positive integer, got {value!r}")
+        if self.batch_size % self.gradient_accumulation_steps:
+            raise ValueError(f"training.batch_size ({self.batch_size}) must be a multiple of "
+                             f"training.gradient_accumulation_steps ({self.gradient_accumulation_steps})")
+        if self.mixed_precision not in (None, "no", "bf16", "fp16"):
+            raise ValueError(f"training.mixed_precision must be null, no, bf16 or fp16, got {self.mixed_precision!r}")
+
+    @property
+    def pack_size(self) -> int:
+        """Samples packed into one forward pass."""
+        return self.batch_size // self.gradient_accumulation_steps
+
+
+@dataclass
+class OptimSection:
+    lr: float = 2e-5
+    betas: tuple = (0.9, 0.95)
+    eps: float = 1e-15
+    weight_decay: float = 0.0
+    max_grad_norm: float = 1.0
+
+    def validate(self):
+        if self.lr <= 0 or self.eps <= 0 or self.weight_decay < 0 or self.max_grad_norm <= 0:
+            raise ValueError("optim: lr, eps and max_grad_norm must be > 0 and weight_decay >= 0")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"optim.betas must be two numbers in [0, 1), got {self.betas}")
+        self.betas = tuple(float(b) for b in self.betas)
+
+
+@dataclass
+class ScheduleSection:
+    name: str = "constant_with_warmup"  # paper: linear warm-up then constant
+    warmup_steps: int = 2500
+
+    def validate(self):
+        if self.name not in SCHEDULES:
+            raise ValueError(f"schedule.name must be one of {list(SCHEDULES)}, got {self.name!r}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"schedule.warmup_steps must be >= 0, got {self.warmup_steps}")
+
+
+@dataclass
+class EmaSection:
+    enabled: bool = True
+    decay: float = 0.9999
+    update_every: int = 1
+
+    def validate(self):
+        if not 0.0 <= self.decay < 1.0:
+            raise ValueError(f"ema.decay must be in [0, 1), got {self.decay}")
+        if self.update_every < 1:
+            raise ValueError(f"ema.update_every must be >= 1, got {self.update_every}")
+
+
+@dataclass
+class LoraSection:
+    enabled: bool = False
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.0
+    experts: tuple = ("act", "gen")  # whose projections get adapters
+    modules: tuple = LORA_MODULES  # which projections of those experts
+    modules_to_save: tuple = ()  # other modules trained in full (e.g. act2embed, embed2act)
+
+    def validate(self):
+        bad = [e for e in self.experts if e not in EXPERTS]
+        if bad or not self.experts:
+            raise ValueError(f"lora.experts must be a non-empty subset of {list(EXPERTS)}, got {list(self.experts)}")
+        bad = [m for m in self.modules if m not in LORA_MODULES]
+        if bad or not self.modules:
+            raise ValueError(f"lora.modules must be a non-empty subset of {list(LORA_MODULES)}, got {list(self.modules)}")
+        if self.r < 1 or self.alpha <= 0 or not 0 <= self.dropout < 1:
+            raise ValueError("lora: r must be >= 1, alpha > 0 and dropout in [0, 1)")
+        self.experts, self.modules = tuple(self.experts), tuple(self.modules)
+        self.modules_to_save = tuple(self.modules_to_save)
+
+
+@dataclass
+class ExportSection:
+    enabled: bool = True
+    dir: str | None = None  # default: <output_dir>/pipeline
+    model_card: str | None = None  # default: <export dir>/README.md
+    scheduler_shift: float = 3.0  # the pipeline's action grid shift (architecture.md §8)
+    name: str = "vega"
+    notes: str = ""  # free text for the model card (e.g. why the recipe departs from the paper)
+    # Planning defaults stored in the pipeline folder (model_index.json "sampling"; keys of
+    # pipeline_inputs.PAPER_SAMPLING); empty = the paper's settings.
+    sampling: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        from ..pipelines.vega.input_checks import check_sampling
+
+        try:
+            self.sampling = check_sampling(self.sampling)
+        except ValueError as err:
+            raise ValueError(f"export.{err}") from None
+
+
+SECTIONS = {
+    "model": ModelSection, "tokenizer": TokenizerSection, "vae": VaeSection, "data": DataSection,
+    "training": TrainingSection, "optim": OptimSection, "schedule": ScheduleSection, "ema": EmaSection,
+    "lora": LoraSection, "export": ExportSection,
+}
+
+
+@dataclass
+class TrainConfig:
+    model: ModelSection = field(default_factory=ModelSection)
+    tokenizer: TokenizerSection = field(default_factory=TokenizerSection)
+    vae: VaeSection = field(default_factory=VaeSection)
+    data: DataSection = field(default_factory=DataSection)
+    training: TrainingSection = field(default_factory=TrainingSection)
+    optim: OptimSection = field(default_factory=OptimSection)
+    schedule: ScheduleSection = field(default_factory=ScheduleSection)
+    ema: EmaSection = field(default_factory=EmaSection)
+    lora: LoraSection = field(default_factory=LoraSection)
+    export: ExportSection = field(default_factory=ExportSection)
+    source: str | None = None  # the YAML it came from (for the model card)
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str | None = None) -> "TrainConfig":
+        unknown = sorted(set(data) - set(SECTIONS) - {"base"})
+        if unknown:
+            raise ValueError(f"unknown config section(s) {unknown}; expected {sorted(SECTIONS)}")
+        sections = {}
+        for name, section_cls in SECTIONS.items():
+            values = data.get(name) or {}
+            if not isinstance(values, dict):
+                raise ValueError(f"config section {name!r} must be a mapping, got {type(values).__name__}")
+            types = {f.name: str(f.type) for f in dataclasses.fields(section_cls)}
+            known = set(types)
+            bad = sorted(set(values) - known)
+            if bad:
+                raise ValueError(f"unknown key(s) {[f'{name}.{k}' for k in bad]}; {name} takes {sorted(known)}")
+            section = section_cls(**{k: _coerce(f"{name}.{k}", types[k], v) for k, v in values.items()})
+            if hasattr(section, "validate"):
+                section.validate()
+            sections[name] = section
+        return cls(**sections, source=source)
+
+
+def _coerce(name: str, type_name: str, value):
+    """YAML 1.1 reads ``1e-3`` as a string: turn numbers written as text into the field's number type."""
+    base = type_name.replace(" | None", "")
+    try:
+        if base == "float" and isinstance(value, (str, int)) and not isinstance(value, bool):
+            return float(value)
+        if base == "int" and isinstance(value, str):
+            return int(value)
+    except ValueError:
+        raise ValueError(f"{name} must be a number ({base}), got {value!r}") from None
+    return value
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+
+def deep_merge(base: dict, update: dict) -> dict:
+    """``update`` merged over ``base`` (nested dicts merged key by key; other values replaced)."""
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def read_yaml(path, _seen: tuple = ()) -> dict:
+    """A recipe YAML with its ``base`` chain resolved (base paths are relative to the including file)."""
+    path = Path(path).resolve()
+    if path in _seen:
+        raise ValueError(f"config base chain loops: {' -> '.join(str(p) for p in (*_seen, path))}")
+    if not path.is_file():
+        raise ValueError(f"config: no such file {str(path)!r}")
+    data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"config {str(path)!r} must hold a mapping at the top level")
+    base = data.pop("base", None)
+    if base:
+        data = deep_merge(read_yaml(path.parent / base, (*_seen, path)), data)
+    return data
+
+
+def apply_overrides(data: dict, overrides) -> dict:
+    """Apply ``key.sub=value`` strings (values parsed as YAML) to a config dict."""
+    out = copy.deepcopy(data)
+    for item in overrides or ():
+        if "=" not in item:
+            raise ValueError(f"override {item!r}: expected dotted.key=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) < 2 or not all(parts):
+            raise ValueError(f"override {item!r}: expected section.key=value (e.g. training.max_steps=10)")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"override {item!r}: {part!r} is not a mapping")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def expand_env(data):
+    """``${VAR}`` / ``$VAR`` in every string value replaced by the environment (unset ones are kept, and
+    :func:`require_resolved` refuses them where the value is used)."""
+    if isinstance(data, dict):
+        return {k: expand_env(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [expand_env(v) for v in data]
+    return os.path.expandvars(data) if isinstance(data, str) else data
+
+
+def require_resolved(name: str, value):
+    """Raise ``ValueError`` when a used config value still holds an unset ``${VAR}``."""
+    texts = value if isinstance(value, (list, tuple)) else [value]
+    for text in texts:
+        if isinstance(text, str) and "$" in text:
+            raise ValueError(f"{name}: {text!r} names an environment variable that is not set")
+    return value
+
+
+def load_train_config(path=None, overrides=None) -> TrainConfig:
+    """Read a recipe YAML (or the defaults when ``path`` is None), apply ``overrides``, expand environment
+    variables, validate."""
+    data = read_yaml(path) if path is not None else {}
+    data = expand_env(apply_overrides(data, overrides))
+    return TrainConfig.from_dict(data, source=None if path is None else str(path))
