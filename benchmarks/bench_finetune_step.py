@@ -18,7 +18,7 @@ import time
 import torch
 
 from vega_hf.training.config import load_train_config
-from vega_hf.training.loop import Trainer
+from vega_hf.training.loop import TrainingRun
 from vega_hf.testing_utils import TINY_VAE, synthetic_rows
 
 
@@ -37,7 +37,7 @@ def main(argv=None) -> int:
                      f"training.output_dir={tmp}/run", "training.resume=none", "export.enabled=false",
                      "training.log_every=1000", "training.checkpoint_every=100000"]
         cfg = load_train_config(args.config, overrides)
-        trainer = Trainer(cfg)
+        trainer = TrainingRun(cfg)
         print(f"config {args.config}: {trainer.param_counts['total'] / 1e6:.2f} M parameters, batch "
               f"{cfg.training.batch_size} in {cfg.training.gradient_accumulation_steps} packs, torch {torch.__version__}")
         for threads in [int(t) for t in args.threads.split(",")]:

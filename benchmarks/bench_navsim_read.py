@@ -19,7 +19,8 @@ from PIL import Image
 
 from vega_hf.data import openscene_format as osf
 from vega_hf.data.instructscene import InstructScene, InstructSceneConfig, iter_examples
-from vega_hf.data.navsim import NavsimReader, SceneFilter, split_paths
+from vega_hf.data.navsim import NavsimReader, split_paths
+from vega_hf.data.navsim_filters import SceneFilter
 
 
 def build_synthetic_tree(root: Path, logs: int, frames: int, size=(1920, 1080)) -> None:

@@ -8,8 +8,9 @@ from PIL import Image
 
 from vega_hf.data import instructions
 from vega_hf.data.instructscene import InstructScene, InstructSceneConfig, iter_examples
-from vega_hf.data.navsim import NavsimReader, load_scene_filter
+from vega_hf.data.navsim import NavsimReader
 from vega_hf.data.navsim_export import export_examples
+from vega_hf.data.navsim_filters import load_scene_filter
 from vega_hf.data.safe_pickle import load_pickle_file
 from vega_hf.utils.poses import deltas_to_poses
 

@@ -8,9 +8,9 @@ import pytest
 
 from vega_hf.data import openscene_format as osf
 from vega_hf.data.navsim import (
-    NavsimReader, SceneFilter, camera_calibration, load_scene_filter, quaternion_matrix, quaternion_yaw,
-    read_token_list, resolve_sensor_path, split_paths,
+    NavsimReader, camera_calibration, quaternion_matrix, quaternion_yaw, resolve_sensor_path, split_paths,
 )
+from vega_hf.data.navsim_filters import SceneFilter, load_scene_filter
 from vega_hf.utils.poses import local_to_global
 
 SPLIT = "mini"
@@ -197,7 +197,7 @@ def test_scene_filter_yaml_and_token_files(tmp_path):
     # Plain token file, comments and YAML-style dashes tolerated.
     txt = tmp_path / "tokens.txt"
     txt.write_text(f"# navtest subset\n{wanted[1]}\n- {wanted[2]}  # inline\n\n")
-    assert read_token_list(txt) == wanted[1:3]
+    assert load_scene_filter(txt).tokens == wanted[1:3]
     assert [s.token for s in NavsimReader(tmp_path, SPLIT, scene_filter=txt)] == wanted[1:3]
     # frame_interval: null means non-overlapping windows (NAVSIM's default, used by navmini).
     osf.write_scene_filter(tmp_path / "f14.yaml", [], None, frame_interval=None)

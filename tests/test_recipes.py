@@ -14,7 +14,7 @@ import torch
 import yaml
 
 from vega_hf.training.config import load_train_config, read_yaml
-from vega_hf.training.loop import Trainer
+from vega_hf.training.loop import TrainingRun
 from vega_hf.testing_utils import tiny_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,7 +42,7 @@ def test_every_config_runs_two_steps_on_the_tiny_model(path, data_path, tmp_path
     extra = ["export.enabled=true"] if lora else []  # the LoRA export (adapter + merged pipeline) is checked below
     cfg = load_train_config(path, tiny_overrides(data_path, str(tmp_path), (raw.get("model") or {}).get("config"))
                             + extra)
-    trainer = Trainer(cfg)
+    trainer = TrainingRun(cfg)
     switches = (raw.get("model") or {}).get("config") or {}
     for key in ("world_model", "planner_expert", "history_actions", "interleave_length"):
         if key in switches:
@@ -76,7 +76,7 @@ def test_two_process_cpu_run_matches_single_process(data_path, tmp_path):
         "training.gradient_accumulation_steps=1", "optim.lr=1e-2", "schedule.warmup_steps=0"]
     single = load_train_config(None, common + [f"training.output_dir={tmp_path / 'single'}",
                                                "training.batch_size=2", "training.gradient_accumulation_steps=2"])
-    Trainer(single).run()
+    TrainingRun(single).run()
     env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false",
            "PYTHONPATH": str(ROOT / "src")}
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",

@@ -15,7 +15,7 @@ from vega_hf.training.ema import EMA
 from vega_hf.training.lora import apply_lora, count_parameters, lora_target_regex
 from vega_hf.training.config import LoraSection, apply_overrides, load_train_config
 from vega_hf.training.data import EpochSampler, example_targets, frame_window
-from vega_hf.training.loop import Trainer
+from vega_hf.training.loop import TrainingRun
 from vega_hf.testing_utils import synthetic_rows, synthetic_trajectory, tiny_overrides
 
 from helpers import tiny_model, tiny_tokenizer, training_batch
@@ -197,14 +197,14 @@ def test_kill_and_resume_equals_uninterrupted_run(data_path, tmp_path):
     # after steps 3, 5 and 7, so each restart throws a step away and resumes mid-epoch 0, at the epoch
     # boundary and mid-epoch 1 (a skipping loader in a later epoch).
     extra = ["training.checkpoint_every=2", "training.gradient_accumulation_steps=2", "ema.decay=0.5"]
-    full = Trainer(tiny_cfg(data_path, tmp_path / "full", steps=8, extra=extra))
+    full = TrainingRun(tiny_cfg(data_path, tmp_path / "full", steps=8, extra=extra))
     full.run()
     part_cfg = tiny_cfg(data_path, tmp_path / "part", steps=8, extra=extra + ["training.keep_checkpoints=1"])
     for kill_at in (3, 5, 7):
-        assert Trainer(part_cfg).run(should_stop=lambda s, k=kill_at: s.step == k).stopped_early
+        assert TrainingRun(part_cfg).run(should_stop=lambda s, k=kill_at: s.step == k).stopped_early
         assert [c.name for c in list_checkpoints(tmp_path / "part")] == [f"step_{kill_at - 1:08d}"]
         part_cfg.training.resume = "auto"
-    resumed = Trainer(part_cfg)
+    resumed = TrainingRun(part_cfg)
     result = resumed.run()
     assert result.state.step == 8 and result.state.epoch == 1
     a, b = _weights(full), _weights(resumed)
@@ -215,7 +215,7 @@ def test_kill_and_resume_equals_uninterrupted_run(data_path, tmp_path):
     log_part = [json.loads(x) for x in (tmp_path / "part" / "train_log.jsonl").read_text().splitlines()]
     assert [r["loss"] for r in log_full[6:]] == [r["loss"] for r in log_part[-2:]]
     # A different run really differs (the comparison can fail).
-    other = Trainer(tiny_cfg(data_path, tmp_path / "other", 1))
+    other = TrainingRun(tiny_cfg(data_path, tmp_path / "other", 1))
     other.run()
     assert not all(torch.equal(a[k], _weights(other)[k]) for k in a)
 
@@ -226,7 +226,7 @@ def test_oversampling_repeats_rows_of_a_speed_label_every_epoch(data_path, tmp_p
     rows = datasets.load_from_disk(data_path)
     speeds = [r["speed"] for r in rows["labels"]]
     label = max(set(speeds), key=speeds.count)
-    trainer = Trainer(tiny_cfg(data_path, tmp_path / "run", steps=1, extra=[f"data.oversample={{{label}: 3}}"]))
+    trainer = TrainingRun(tiny_cfg(data_path, tmp_path / "run", steps=1, extra=[f"data.oversample={{{label}: 3}}"]))
     sampler = trainer.sampler
     want = [3 if s == label else 1 for s in speeds]
     for epoch in (0, 1):
@@ -255,7 +255,7 @@ def test_export_writes_an_ema_pipeline_with_card(data_path, tmp_path):
     cfg = tiny_cfg(data_path, tmp_path / "run", steps=2, extra=["export.enabled=true", "ema.decay=0.5",
                                                                  f"export.model_card={tmp_path / 'card.md'}",
                                                                  "export.sampling={num_trajectories: 2, select: medoid}"])
-    trainer = Trainer(cfg)
+    trainer = TrainingRun(cfg)
     result = trainer.run()
     pipe = VegaPipeline.from_pretrained(result.export_dir)
     exported = dict(pipe.model.named_parameters())

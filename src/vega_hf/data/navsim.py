@@ -12,6 +12,7 @@ whose current frame (index 3) has no ``roadblock_ids`` are dropped, and the scen
 current frame. Two checks NAVSIM does not do are added, and counted in :class:`ScanStats` instead of crashing:
 a gap of more than ``max_gap_s`` (0.55 s) between consecutive frames of a window (OpenScene dropped frames
 there, so "frame k" would not be "k x 0.5 s"), and a missing CAM_F0 image for any frame the caller needs.
+The filter itself and its YAML / token-file reader are in :mod:`vega_hf.data.navsim_filters`.
 
 Conventions: poses are (x, y, heading) in float64, in the ego frame of the current frame (rear axle, x forward,
 y left, heading CCW, see :mod:`vega_hf.utils.poses`); the heading of a frame is the yaw of ``ego2global_rotation``
@@ -30,14 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from vega_hf.data.navsim_filters import NUM_HISTORY_FRAMES, SceneFilter, load_scene_filter
 from vega_hf.data.safe_pickle import load_pickle_file
 from vega_hf.utils.poses import global_to_local
 
 logger = logging.getLogger(__name__)
 
 CAMERA = "CAM_F0"
-NUM_HISTORY_FRAMES = 4
-NUM_FUTURE_FRAMES = 10
 MAX_FRAME_GAP_S = 0.55
 # Frames whose CAM_F0 image the dataset builder needs: history 0..3 and the 8 future frames 4..11.
 BUILDER_CAMERA_FRAMES = tuple(range(12))
@@ -54,108 +54,6 @@ SPLITS = {
     "private_test_e2e": ("private_test_e2e", None),
     "warmup_test_e2e": ("mini", "warmup_test_e2e"),
 }
-
-
-# -- scene filters and token lists -------------------------------------------------------------------------
-
-
-@dataclass
-class SceneFilter:
-    """The fields of NAVSIM's ``SceneFilter`` this reader honours (same names and meaning)."""
-
-    num_history_frames: int = NUM_HISTORY_FRAMES
-    num_future_frames: int = NUM_FUTURE_FRAMES
-    frame_interval: int | None = 1  # None -> num_frames (NAVSIM's default: non-overlapping windows)
-    has_route: bool = True
-    max_scenes: int | None = None
-    log_names: list[str] | None = None
-    tokens: list[str] | None = None
-
-    def __post_init__(self):
-        if self.num_history_frames < 1 or self.num_future_frames < 0:
-            raise ValueError(f"num_history_frames must be >= 1 and num_future_frames >= 0, got "
-                             f"{self.num_history_frames}, {self.num_future_frames}")
-        if self.frame_interval is not None and self.frame_interval < 1:
-            raise ValueError(f"frame_interval must be >= 1 or None, got {self.frame_interval}")
-
-    @property
-    def num_frames(self) -> int:
-        return self.num_history_frames + self.num_future_frames
-
-    @property
-    def stride(self) -> int:
-        return self.num_frames if self.frame_interval is None else self.frame_interval
-
-
-def _yaml_scalar(value, kind, name):
-    # The YAML is read with BaseLoader (every scalar a string) so that a token such as 1234567890123456 or
-    # 12e4567890abcdef stays a string; typed fields are converted here.
-    if value is None or (isinstance(value, str) and value.strip().lower() in ("null", "~", "none", "")):
-        return None
-    try:
-        if kind is bool:
-            v = str(value).strip().lower()
-            if v not in ("true", "false"):
-                raise ValueError(v)
-            return v == "true"
-        return kind(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"scene filter field {name!r} must be a {kind.__name__}, got {value!r}") from None
-
-
-def _str_list(value, name):
-    if value is None or (isinstance(value, str) and value.strip().lower() in ("", "null", "~")):
-        return None
-    if not isinstance(value, list):
-        raise ValueError(f"scene filter field {name!r} must be a list, got {type(value).__name__}")
-    return [str(v).strip().strip("'\"") for v in value]
-
-
-def load_scene_filter(path: str | os.PathLike) -> SceneFilter:
-    """Read a NAVSIM scene-filter YAML (``navtrain.yaml`` ...) or a plain token file (one token a line).
-
-    Returns a :class:`SceneFilter`. A plain token file gives the navtrain / navtest slicing (4 + 10 frames,
-    stride 1, route required) with its tokens.
-    """
-    import yaml
-
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"scene_filter {str(path)!r} is not a file (expected a NAVSIM scene-filter YAML or a token list)")
-    text = path.read_text()
-    if path.suffix.lower() not in (".yaml", ".yml"):
-        return SceneFilter(tokens=_read_plain_tokens(text, path))
-    data = yaml.load(text, Loader=yaml.BaseLoader)
-    if not isinstance(data, dict):
-        raise ValueError(f"scene_filter {str(path)!r}: expected a YAML mapping with a 'tokens' list, got {type(data).__name__}")
-    defaults = SceneFilter()
-    kw = {}
-    for name, kind in (("num_history_frames", int), ("num_future_frames", int), ("frame_interval", int),
-                       ("has_route", bool), ("max_scenes", int)):
-        if name in data:
-            kw[name] = _yaml_scalar(data[name], kind, name)
-            if kw[name] is None and name in ("num_history_frames", "num_future_frames", "has_route"):
-                kw[name] = getattr(defaults, name)
-    kw["log_names"] = _str_list(data.get("log_names"), "log_names")
-    kw["tokens"] = _str_list(data.get("tokens"), "tokens")
-    return SceneFilter(**kw)
-
-
-def _read_plain_tokens(text: str, path) -> list[str]:
-    tokens = []
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip().lstrip("-").strip().strip("'\"")
-        if not line:
-            continue
-        if any(c.isspace() for c in line):
-            raise ValueError(f"token file {str(path)!r} line {n}: expected one token per line, got {line!r}")
-        tokens.append(line)
-    return tokens
-
-
-def read_token_list(path: str | os.PathLike) -> list[str]:
-    """The token list of a scene-filter YAML or plain token file (empty list if the filter has none)."""
-    return load_scene_filter(path).tokens or []
 
 
 # -- frames -> poses, calibration, paths ---------------------------------------------------------------------
@@ -259,9 +157,6 @@ class ScanStats:
     duplicate_token: int = 0  # skipped: token already produced by an earlier window
     kept: int = 0
     tokens_not_found: int = 0  # filter tokens that no window of the scanned logs produced
-
-    def merge(self, other: "ScanStats") -> "ScanStats":
-        return ScanStats(**{f.name: getattr(self, f.name) + getattr(other, f.name) for f in dataclasses.fields(self)})
 
     def summary(self) -> str:
         return ", ".join(f"{f.name}={getattr(self, f.name)}" for f in dataclasses.fields(self))

@@ -23,7 +23,7 @@ from vega_hf.sim.checks import comfort_ok
 from vega_hf.sim.geometry import EgoParameters
 from vega_hf.sim.paths import Path
 from vega_hf.sim.profiles import DT, T_FUT
-from vega_hf.sim.traffic import GREEN, RED, T0_INDEX, TIMES, SignalPlan, Tracks
+from vega_hf.sim.traffic import RED, T0_INDEX, TIMES, SignalPlan, Tracks
 
 EGO = EgoParameters()
 FRONT, REAR, WIDTH = EGO.front_length, EGO.rear_length, EGO.width
@@ -113,9 +113,6 @@ class PlanContext:
                 ttr = np.where(nxt >= np.arange(len(t)), (nxt - np.arange(len(t))) * DT, np.inf)
                 self.states[group] = st[: len(T_FUT)]
                 self.time_to_red[group] = ttr[: len(T_FUT)]
-
-    def light_state(self, group: str, k: int) -> int:
-        return GREEN if self.signals is None else int(self.states[group][k])
 
     def leads(self, route: Route) -> tuple[np.ndarray, np.ndarray]:
         """Agents on the route's lanes: rear-bumper arclength on the route (A, 51) (NaN when off the route)

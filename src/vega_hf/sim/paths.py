@@ -166,18 +166,6 @@ class Path:
         """Unwrapped heading (continuous along the path)."""
         return np.interp(np.asarray(s, dtype=np.float64), self.s, self.heading)
 
-    def lane_at(self, s: float) -> str | None:
-        for lane_id, a, b in self.spans:
-            if a - 1e-6 <= s <= b + 1e-6:
-                return lane_id
-        return None
-
-    def span_of(self, lane_id: str) -> tuple[float, float] | None:
-        for lid, a, b in self.spans:
-            if lid == lane_id:
-                return a, b
-        return None
-
     def project(self, points) -> tuple[np.ndarray, np.ndarray]:
         """(..., 2) points -> (s, d): arclength and signed lateral offset (left positive)."""
         from vega_hf.utils.geometry2d import project_to_polyline

@@ -55,7 +55,7 @@ def make_accelerator(cfg: TrainConfig):
     return Accelerator(**kwargs)
 
 
-class Trainer:
+class TrainingRun:
     """State of one run; :meth:`run` trains to ``training.max_steps`` (or until ``should_stop``)."""
 
     def __init__(self, cfg: TrainConfig, accelerator=None):
@@ -227,5 +227,5 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, should_stop=None, accelerator=None) -> TrainResult:
-    """Build a :class:`Trainer` from ``cfg`` and run it."""
-    return Trainer(cfg, accelerator).run(should_stop)
+    """Build a :class:`TrainingRun` from ``cfg`` and run it."""
+    return TrainingRun(cfg, accelerator).run(should_stop)

@@ -57,14 +57,6 @@ def points_in_polygon(points, polygon):
     return np.count_nonzero(crosses & (px < x_at), axis=-1) % 2 == 1
 
 
-def points_in_any_polygon(points, polygons):
-    """(..., 2) points against a list of polygons -> (..., len(polygons)) bool membership."""
-    points = np.asarray(points, dtype=np.float64)
-    if not polygons:
-        return np.zeros(points.shape[:-1] + (0,), dtype=bool)
-    return np.stack([points_in_polygon(points, p) for p in polygons], -1)
-
-
 def convex_polygons_overlap(a, b):
     """Separating-axis test for convex polygons with the same vertex count (e.g. oriented boxes).
 
@@ -135,8 +127,8 @@ def polygon_bounds(polygon):
 def points_in_polygons(points, polygons):
     """Even-odd membership of many points in several polygons, testing only points inside each bounding box.
 
-    Same answers as :func:`points_in_any_polygon`, much faster when polygons are small against the spread of
-    the points (map polygons against every ego corner of every plan).
+    Same answers as :func:`points_in_polygon` applied to each polygon in turn, much faster when polygons are
+    small against the spread of the points (map polygons against every ego corner of every plan).
 
     Args:
         points: (..., 2).

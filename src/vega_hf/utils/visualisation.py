@@ -20,13 +20,6 @@ PLAN_COLORS = INTENT_COLORS
 BACKGROUND, TEXT = (24, 24, 28), (225, 225, 225)
 
 
-def camera_from_example(camera: dict) -> Camera:
-    """The sim :class:`Camera` from an example's ``camera`` column (NAVSIM calibration conventions)."""
-    return Camera(np.asarray(camera["intrinsic"], dtype=np.float64),
-                  np.asarray(camera["sensor2ego_rotation"], dtype=np.float64),
-                  np.asarray(camera["sensor2ego_translation"], dtype=np.float64), tuple(camera["image_size"]))
-
-
 def project_plan(camera: Camera, plan, samples: int = 4, near: float = 0.5) -> np.ndarray:
     """(8, 3) plan -> (M, 2) pixels of the ground path from the ego origin, densified ``samples`` x per step;
     points behind ``near`` metres in front of the camera are dropped."""

@@ -44,11 +44,6 @@ def normalise(deltas, config: VegaConfig):
     return P.normalise_actions(to_action_space(deltas, config), config.action_mean, config.action_std)
 
 
-def denormalise(actions, config: VegaConfig):
-    """(..., 3) normalised actions -> raw deltas (inverse of :func:`normalise`)."""
-    return from_action_space(P.denormalise_actions(actions, config.action_mean, config.action_std), config)
-
-
 def _prior(deltas, config: VegaConfig, past_deltas):
     """What the normalised actions are offsets from, in the action space (:func:`to_action_space`),
     broadcastable to ``deltas`` (..., T, 3): ``action_mean`` for ``action_prior="mean"``; the last of
