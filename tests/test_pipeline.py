@@ -10,7 +10,7 @@ from diffusers import FlowMatchEulerDiscreteScheduler
 from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
 
 from vega_hf.utils import poses as P
-from vega_hf.pipelines.vega.guidance import guide_actions, guide_image, make_scheduler
+from vega_hf.pipelines.vega.guidance import guide_actions, guide_image
 from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 from vega_hf.models.vega.action_space import normalise
 from vega_hf.models.vega.image_processing import patchify, unpatchify
@@ -156,14 +156,6 @@ def test_future_image_equals_full_recompute_reference(tok):
     args["generator"] = torch.Generator().manual_seed(1)
     nocache = pipe([scene], [text], use_kv_cache=False, **args)
     torch.testing.assert_close(nocache.future_images, out.future_images, atol=5e-5, rtol=1e-4)
-
-
-def test_grid_is_the_shifted_linspace_whatever_the_scheduler_config():
-    for sched in (FlowMatchEulerDiscreteScheduler(), FlowMatchEulerDiscreteScheduler(
-            use_dynamic_shifting=True, use_karras_sigmas=True, shift_terminal=0.2, stochastic_sampling=True)):
-        got = make_scheduler(sched, 20, 3.0).sigmas.double()
-        torch.testing.assert_close(got, torch.tensor(grid(20, 3.0), dtype=torch.float64), atol=1e-6, rtol=0)
-    assert got[1] == pytest.approx(3 * (18 / 19) / (1 + 2 * (18 / 19)), abs=1e-6)  # t = 18/19 shifted by 3
 
 
 def test_guidance_one_equals_conditional_only(tok):

@@ -16,6 +16,7 @@ Importing :class:`VegaConfig` / :class:`VegaModel` (or anything that uses them) 
 ``vega_hf`` registers them at once, so ``AutoModel.from_pretrained(folder)`` works without naming a class.
 """
 
+# ruff: noqa: F401  (the TYPE_CHECKING imports below are the public API, listed in __all__ from _EXPORTS)
 from __future__ import annotations
 
 import importlib
@@ -52,7 +53,7 @@ _EXPORTS = {
 }
 __all__ = ["__version__", *_EXPORTS]
 
-if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
+if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only (names re-exported through __all__)
     from .conversion.convert import convert_release
     from .data.instructscene import InstructScene
     from .eval.navsim.agent import VegaAgent
@@ -95,8 +96,7 @@ class _LegacyModules:
     loader shim ``vega_pipeline.py`` of such a folder runs ``from vega_hf.pipeline_vega import VegaPipeline``.
     Each old path is served by the module that defines the class now; no file exists under the old name."""
 
-    PATHS = {"vega_hf.pipeline_vega": "vega_hf.pipelines.vega.pipeline_vega",
-             "vega_hf.modeling_vega": "vega_hf.models.vega.modeling_vega"}
+    PATHS = {"vega_hf.pipeline_vega": "vega_hf.pipelines.vega.pipeline_vega"}
 
     @classmethod
     def find_spec(cls, fullname, path=None, target=None):

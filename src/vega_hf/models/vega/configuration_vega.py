@@ -292,7 +292,7 @@ class VegaConfig(PreTrainedConfig):
     @property
     def future_frame_index(self) -> int | None:
         """Index (0 = +0.5 s) of the world-model target frame for the deterministic modes; ``None`` for
-        ``none`` and ``random_frame`` (sampled per sample by ``processing_vega.select_future_index``)."""
+        ``none`` and ``random_frame`` (sampled per sample by ``sequence.select_future_index``)."""
         return {"plan_end": self.action_horizon - 1, "next_frame": 0}.get(self.world_model)
 
     # ------------------------------------------------------------------------------------------ presets

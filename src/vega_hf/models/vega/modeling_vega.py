@@ -21,6 +21,7 @@ Entry points:
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import torch
@@ -116,6 +117,19 @@ class VegaPreTrainedModel(PreTrainedModel):
             init.zeros_(module.bias)
         elif hasattr(module, "position_embedding") and hasattr(module, "position_ids"):  # SigLIP embeddings
             init.copy_(module.position_ids, torch.arange(module.position_ids.shape[-1]).expand((1, -1)))
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
+        """transformers' loading; a VegaPipeline folder (weights in ``model/``) gets an error that says so."""
+        path = os.fspath(pretrained_model_name_or_path) if isinstance(pretrained_model_name_or_path, os.PathLike) \
+            else pretrained_model_name_or_path
+        if (isinstance(path, str) and kwargs.get("subfolder") in (None, "") and os.path.isdir(path)
+                and os.path.isfile(os.path.join(path, "model_index.json"))
+                and not os.path.isfile(os.path.join(path, "config.json"))):
+            raise ValueError(f"pretrained_model_name_or_path: {path!r} is a VegaPipeline folder; its model is in "
+                             f"'model/': pass subfolder='model' ({cls.__name__}.from_pretrained(path, "
+                             "subfolder='model')), or load the whole pipeline with VegaPipeline.from_pretrained(path)")
+        return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
 
 
 class VegaModel(VegaPreTrainedModel):

@@ -1,11 +1,6 @@
-"""Sampling grid, classifier-free guidance and the consensus plan choice of the Vega pipeline (architecture.md §8).
+"""Classifier-free guidance and the consensus plan choice of the Vega pipeline (architecture.md §8).
 
-Flow convention: t = 1 is noise, x_t = (1 - t) x0 + t eps, the network returns v = eps - x0, and an Euler
-step from t_i to t_{i+1} is x <- x - v (t_i - t_{i+1}).
-
-Grid: t = linspace(1, 0, N), shifted t' = s t / (1 + (s - 1) t), N - 1 model evaluations. diffusers'
-``FlowMatchEulerDiscreteScheduler`` with ``shift=s`` given the N - 1 unshifted sigmas (it appends t = 0)
-produces exactly this grid and this Euler step.
+Velocities v = eps - x0 (t = 1 is noise; the grid is in :mod:`.scheduling`).
 
 Guidance is nested, not additive. Actions (per-token renorm after the text stage):
     v_txt = v_notext + s_text (v_cond - v_notext)
@@ -22,26 +17,10 @@ A scale of exactly 1 removes its stage (its context is then not evaluated at all
 
 from __future__ import annotations
 
+import operator
+
 import numpy as np
 import torch
-from diffusers import FlowMatchEulerDiscreteScheduler
-
-
-_PLAIN_GRID = dict(use_dynamic_shifting=False, shift_terminal=None, use_karras_sigmas=False, use_exponential_sigmas=False,
-                   use_beta_sigmas=False, invert_sigmas=False, stochastic_sampling=False)
-
-
-def make_scheduler(scheduler, num_points: int, shift: float, device=None) -> FlowMatchEulerDiscreteScheduler:
-    """A fresh scheduler (the pipeline's config, ``shift`` overridden) set to the N-point shifted grid.
-
-    ``sigmas`` of the result holds the N grid points t'_0 = 1 > ... > t'_{N-1} = 0; one instance per
-    denoised quantity because ``step`` advances an internal index. Options of the component's config that
-    would bend this grid (dynamic shifting, Karras / exponential / beta sigmas, terminal stretch, stochastic
-    steps) are switched off: the model was trained for, and is sampled on, this one grid.
-    """
-    sched = FlowMatchEulerDiscreteScheduler.from_config(scheduler.config, **_PLAIN_GRID, shift=shift)
-    sched.set_timesteps(sigmas=torch.linspace(1.0, 0.0, num_points)[:-1].tolist(), device=device)
-    return sched
 
 
 def _renorm(v: torch.Tensor, v_ref: torch.Tensor, dims, renorm_min: float) -> torch.Tensor:
@@ -90,3 +69,31 @@ def medoid_index(plans) -> int:
         raise ValueError(f"plans: expected (N, T, >=2) poses with N >= 1, got shape {p.shape}")
     dist = np.linalg.norm(p[:, None, :, :2] - p[None, :, :, :2], axis=-1).mean(-1)  # (N, N) mean waypoint distance
     return int(np.argmin(dist.sum(1)))
+
+
+def choose_plans(select, scenes: list, plans: torch.Tensor) -> torch.Tensor:
+    """Best-of-N: the (B,) plan index per scene, 0 without ``select``.
+
+    Args:
+        select: None, "medoid" (:func:`medoid_index`) or ``select(scene, plans) -> int``.
+        scenes: B per-scene objects handed to ``select`` (a caller's scene, or {"index", "instruction", "images"}).
+        plans: (B, N, T, 3) poses; ``select`` sees one scene's (N, T, 3) as numpy.
+    """
+    b, n = plans.shape[:2]
+    chosen = torch.zeros(b, dtype=torch.long)
+    if select == "medoid":  # the built-in by name goes through the same per-scene path as any callable
+        select = lambda scene, p: medoid_index(p)  # noqa: E731
+    if select is not None:
+        for i in range(b):
+            chosen[i] = _check_index(select(scenes[i], plans[i].numpy()), n)
+    return chosen
+
+
+def _check_index(value, n: int) -> int:
+    try:
+        index = operator.index(value)
+    except TypeError:
+        raise ValueError(f"select: must return an integer plan index, got {type(value).__name__}") from None
+    if not 0 <= index < n:
+        raise ValueError(f"select: returned index {index}, expected 0 <= index < num_trajectories={n}")
+    return index

@@ -1,4 +1,4 @@
-"""Input checking for :class:`~vega_hf.pipelines.vega.pipeline_vega.VegaPipeline`: every bad argument raises a ``ValueError``
+"""Input checking for :class:`~vega_hf.VegaPipeline`: every bad argument raises a ``ValueError``
 that names the argument and says what was expected, before any model work starts.
 
 Legend: B scenes, K history frames (``config.num_history_frames``, oldest first), N trajectories per scene,
@@ -242,6 +242,11 @@ def check_num_trajectories(name: str, value) -> int:
     return value
 
 
+_CHECKS = {"num_inference_steps": check_steps, "timestep_shift": check_positive,
+           "text_guidance_scale": check_scale, "image_guidance_scale": check_scale,
+           "num_trajectories": check_num_trajectories}
+
+
 def check_select(value):
     if value is not None and not callable(value) and value not in SELECT_NAMES:
         raise ValueError(f"select: expected a callable select(scene, plans) -> index, one of {list(SELECT_NAMES)} "
@@ -258,10 +263,63 @@ def check_sampling(sampling) -> dict:
     unknown = sorted(set(sampling) - set(PAPER_SAMPLING))
     if unknown:
         raise ValueError(f"sampling: unknown keys {unknown}; expected a subset of {sorted(PAPER_SAMPLING)}")
-    checks = {"num_inference_steps": check_steps, "timestep_shift": check_positive,
-              "text_guidance_scale": check_scale, "image_guidance_scale": check_scale,
-              "num_trajectories": check_num_trajectories}
     if sampling.get("select") not in (None, *SELECT_NAMES):  # a folder (JSON) can only name a built-in
         raise ValueError(f"sampling['select']: expected one of {list(SELECT_NAMES)} or None, "
                          f"got {sampling['select']!r}")
-    return {k: v if k == "select" else checks[k](f"sampling['{k}']", v) for k, v in sampling.items()}
+    return {k: v if k == "select" else _CHECKS[k](f"sampling['{k}']", v) for k, v in sampling.items()}
+
+
+def check_call_settings(settings: dict, defaults: dict, output_type: str) -> dict:
+    """A call's planning settings (keys of :data:`PAPER_SAMPLING`): each None takes its value from
+    ``defaults`` (the folder's, else the paper's), then every value is checked under the argument's name."""
+    if output_type not in OUTPUT_TYPES:
+        raise ValueError(f"output_type: expected one of {list(OUTPUT_TYPES)}, got {output_type!r}")
+    pick = {k: defaults[k] if v is None else v for k, v in settings.items()}
+    return {k: check_select(v) if k == "select" else _CHECKS[k](k, v) for k, v in pick.items()}
+
+
+def check_future_settings(future: dict, config: VegaConfig, generate: bool) -> dict:
+    """The future-image settings of a call: ``num_inference_steps``, ``timestep_shift``, ``scales`` (text,
+    image, action), checked when ``generate``; ``index``: the future step the prompt names (or None)."""
+    out = dict(future, index=future_frame_index(config, future["frame_index"]))
+    if generate:
+        if config.world_model == "none":
+            raise ValueError("generate_future_image: this model has no world model (config.world_model='none')")
+        out["num_inference_steps"] = check_steps("future_num_inference_steps", future["num_inference_steps"])
+        out["timestep_shift"] = check_positive("future_timestep_shift", future["timestep_shift"])
+        out["scales"] = tuple(check_scale(f"future_{k}_guidance_scale", v)
+                              for k, v in zip(("text", "image", "action"), future["scales"]))
+    return out
+
+
+def future_frame_index(config: VegaConfig, value) -> int | None:
+    """The future step (0 = +0.5 s) named in the prompt: only for ``world_model="random_frame"`` (default: the
+    plan end); None for the other world models, whose frame is fixed."""
+    if value is None:
+        return config.action_horizon - 1 if config.world_model == "random_frame" else None
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < config.action_horizon:
+        raise ValueError(f"future_frame_index: expected an integer in [0, {config.action_horizon}), got {value!r}")
+    if config.world_model != "random_frame":
+        raise ValueError(f"future_frame_index: only used with config.world_model='random_frame' (this model "
+                         f"predicts {config.world_model!r}); pass None")
+    return value
+
+
+def check_callback(callback, tensor_inputs, allowed) -> list:
+    """The tensor names a ``callback_on_step_end`` receives (default ``["latents"]``); diffusers'
+    ``PipelineCallback`` objects name their own."""
+    if callback is None:
+        return []
+    from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+
+    if isinstance(callback, (PipelineCallback, MultiPipelineCallbacks)):
+        tensor_inputs = callback.tensor_inputs
+    elif not callable(callback):
+        raise ValueError(f"callback_on_step_end: expected a callable fn(pipe, step, timestep, tensors) -> dict, got "
+                         f"{type(callback).__name__}")
+    names = ["latents"] if tensor_inputs is None else list(tensor_inputs)
+    bad = [n for n in names if n not in allowed]
+    if bad:
+        raise ValueError(f"callback_on_step_end_tensor_inputs: {bad} are not tensors of this pipeline; expected a "
+                         f"subset of {list(allowed)}")
+    return names

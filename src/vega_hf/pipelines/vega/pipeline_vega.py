@@ -1,24 +1,27 @@
 """VegaPipeline: instruction-conditioned planning (and optional future-image generation) with a cached prefix.
 
-A diffusers ``DiffusionPipeline`` over four components: ``model`` (:class:`~vega_hf.models.vega.modeling_vega.VegaModel`),
-``vae`` (diffusers ``AutoencoderKL``, FLUX layout), ``scheduler`` (``FlowMatchEulerDiscreteScheduler``; its
-config is used, its shift is set per call) and ``tokenizer`` (transformers).
+A diffusers ``DiffusionPipeline`` over four components: ``model`` (:class:`~vega_hf.VegaModel`), ``vae``
+(diffusers ``AutoencoderKL``, FLUX layout), ``scheduler`` (``FlowMatchEulerDiscreteScheduler``; the call's
+shift is set on it, and a swapped-in scheduler changes the grid, :mod:`.scheduling`) and ``tokenizer``.
 
 One call (architecture.md §8), B scenes, N trajectories per scene, T = 8 steps:
   1. every history frame is resized once and goes through the VAE once (posterior mean by default);
   2. each scene's prefix (history + instruction) is prefilled once: one copy of the history shared by the
-     cond / no-text contexts, plus the text-only no-image sequence (:mod:`vega_hf.pipelines.vega.prefix_cache`);
+     cond / no-text contexts, plus the text-only no-image sequence (:mod:`.prefix_cache`);
   3. Euler on the shifted grid (t = 1 is noise), each step ONE forward of the B x contexts x N noisy action
-     blocks against the cache, nested CFG with per-token renorm (:mod:`vega_hf.pipelines.vega.guidance`);
+     blocks against the cache, nested CFG with per-token renorm (:mod:`.guidance`);
   4. best-of-N: ``select(scene, plans) -> index`` per scene, or ``select="medoid"`` (the consensus plan,
-     :func:`~vega_hf.pipelines.vega.guidance.medoid_index`); plan 0 without ``select``;
+     :func:`~.guidance.medoid_index`); plan 0 without ``select``;
   5. optionally the future image: the chosen clean plan is appended to the cached contexts (one forward), then
      a second Euler loop runs only the image tokens of the cond / no-text / no-image / no-action contexts.
      The release does not document its image CFG; the nesting, the global renorm and the defaults (50 points,
      shift 3, scales 4 / 2 / 2) follow BAGEL's image generation and are this project's choice.
 
-Planning settings a call leaves out come from the folder's ``sampling`` (model_index.json; e.g. settings
-tuned for a small model on a validation split), then from the paper (:data:`~vega_hf.pipelines.vega.input_checks.PAPER_SAMPLING`).
+Planning settings a call leaves out come from the folder's ``sampling`` (model_index.json; e.g. settings tuned
+for a small model on a validation split), then from the paper (:data:`~.input_checks.PAPER_SAMPLING`; the
+shift from the scheduler's config). After every denoising step ``callback_on_step_end(pipe, step, timestep,
+tensors)`` may read or replace ``latents`` (the action loop) or ``future_image_latents`` (the image loop);
+setting ``pipe._interrupt = True`` there stops denoising (the call returns the plans as they are, no image).
 
 Outputs: trajectories (B, N, T, 3) poses (x, y, heading) in the current ego frame (metres, radians);
 actions: the same plans as normalised per-step deltas.
@@ -26,34 +29,46 @@ actions: the same plans as normalised per-step deltas.
 
 from __future__ import annotations
 
-import operator
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from diffusers import AutoencoderKL, DiffusionPipeline, FlowMatchEulerDiscreteScheduler
 from diffusers.image_processor import VaeImageProcessor
-from diffusers.utils import BaseOutput, logging
+from diffusers.utils import BaseOutput, logging, replace_example_docstring
 from diffusers.utils.torch_utils import randn_tensor
 
-from ...models.vega.modeling_vega import VegaModel
-from .folder import FolderFormatMixin
-from .guidance import guide_actions, guide_image, make_scheduler, medoid_index
-from .input_checks import (OUTPUT_TYPES, PAPER_SAMPLING, check_generator, check_noise, check_num_trajectories,
-                           check_positive, check_request, check_sampling, check_scale, check_select, check_steps)
-from .prefix_cache import CachedEvaluator, build_prefix, scene_sequences
 from ...models.vega.action_space import actions_to_plan
 from ...models.vega.image_processing import patchify, preprocess_frames, unpatchify, vae_decode, vae_encode
+from ...models.vega.modeling_vega import VegaModel
 from ...models.vega.packing import pack
 from ...models.vega.sequence import clean_action_block, noisy_action_block, noisy_image_block
 from ...models.vega.tokenization import check_tokenizer
+from .folder import FolderFormatMixin
+from .guidance import choose_plans, guide_actions, guide_image
+from .input_checks import (PAPER_SAMPLING, check_call_settings, check_callback, check_future_settings,
+                           check_generator, check_noise, check_request, check_sampling)
+from .prefix_cache import CachedEvaluator, build_prefix, scene_sequences
+from .scheduling import retrieve_timesteps
 
 logger = logging.get_logger(__name__)
 
+EXAMPLE_DOC_STRING = """
+    Examples:
+        ```py
+        >>> import torch
+        >>> from vega_hf import VegaPipeline, past_actions_from_poses
 
-def _medoid_select(scene, plans) -> int:
-    """``select="medoid"``: the consensus plan of the scene's N (``medoid_index``)."""
-    return medoid_index(plans)
+        >>> pipe = VegaPipeline.from_pretrained("path/to/vega-pipeline")  # e.g. vega_hf/assets/vega-sim
+        >>> frames = [...]  # the 4 CAM_F0 frames, oldest first (t = -1.5, -1.0, -0.5, 0 s), PIL RGB images
+        >>> past = past_actions_from_poses([[-15, 0, 0], [-10, 0, 0], [-5, 0, 0], [0, 0, 0]])  # 10 m/s, straight
+        >>> out = pipe(frames, "Turn left at the next intersection.", past_actions=past,
+        ...            generator=torch.Generator().manual_seed(0))
+        >>> out.trajectories.shape  # (scenes, plans, 8 steps of 0.5 s, x / y / heading in the ego frame)
+        (1, 9, 8, 3)
+        ```
+"""
+
 
 @dataclass
 class VegaPipelineOutput(BaseOutput):
@@ -98,10 +113,25 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
                              f"downsampling (model config), got {vae.config.latent_channels} and {factor}x")
         self.image_processor = VaeImageProcessor(vae_scale_factor=factor)
 
+    _callback_tensor_inputs = ["latents", "future_image_latents"]
+
     @property
     def sampling_defaults(self) -> dict:
-        """The planning settings a call gets when it names none: the folder's ``sampling`` over the paper's."""
-        return {**PAPER_SAMPLING, **(self.config.get("sampling") or {})}
+        """The planning settings a call gets when it names none: the folder's ``sampling``, else the paper's,
+        with the scheduler's configured shift as the paper-default ``timestep_shift``."""
+        shift = self.scheduler.config.get("shift")
+        base = {**PAPER_SAMPLING, **({"timestep_shift": float(shift)} if shift is not None else {})}
+        return {**base, **(self.config.get("sampling") or {})}
+
+    @property
+    def interrupt(self) -> bool:
+        """True once a callback set ``pipe._interrupt = True``: the remaining denoising steps are skipped."""
+        return getattr(self, "_interrupt", False)
+
+    @property
+    def num_timesteps(self) -> int:
+        """Model evaluations of the last denoising loop that started."""
+        return getattr(self, "_num_timesteps", 0)
 
     # ------------------------------------------------------------------------------------------------ stages
     def encode_history(self, frames: list, sample: bool = False, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,48 +176,50 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
         # with the CPU prefix every step.
         return chunk.to(self.model.device) if isinstance(evaluator, CachedEvaluator) else chunk
 
-    def sample_actions(self, evaluator, table, noise, contexts, num_inference_steps, timestep_shift,
-                       text_scale, image_scale) -> torch.Tensor:
+    def _step_end(self, callback, names, step, timestep, tensors: dict) -> dict:
+        """Hand ``tensors`` (those of ``names`` present in this loop) to the callback; its dict replaces them."""
+        if callback is None:
+            return tensors
+        out = callback(self, step, timestep, {k: v for k, v in tensors.items() if k in names})
+        return {**tensors, **{k: v for k, v in (out or {}).items() if k in tensors}}
+
+    def sample_actions(self, evaluator, table, noise, contexts, num_inference_steps, timestep_shift, text_scale,
+                       image_scale, callback=None, callback_names=()) -> torch.Tensor:
         """Denoise the (B, N, T, A) action noise against the prefix; returns the normalised plans x0."""
-        config = self.model.config
+        config, sched = self.model.config, self.scheduler
         b, n, t, a = noise.shape
         c = len(contexts)
-        sched = make_scheduler(self.scheduler, num_inference_steps, timestep_shift, device=noise.device)
+        timesteps = retrieve_timesteps(sched, num_inference_steps, timestep_shift, device=noise.device)
+        self._num_timesteps = len(timesteps)
         rep = lambda x: x[:, None].expand(b, c, n, t, a).reshape(b * c * n, t, a)  # noqa: E731  (scene, ctx, traj)
         ids = [i for i in table.ids(contexts) for _ in range(n)]
         x = noise
         chunk = pack([[noisy_action_block(config, xi, float(sched.sigmas[0]))] for xi in rep(x).cpu()], config,
                      prefix=evaluator.state, contexts=ids)
         chunk = self._place(evaluator, chunk)
-        with self.progress_bar(total=num_inference_steps - 1) as bar:
-            for i in range(num_inference_steps - 1):
+        with self.progress_bar(total=len(timesteps)) as bar:
+            for i, ts in enumerate(timesteps):
+                if self.interrupt:
+                    break
                 v = evaluator.velocities(chunk).action.to(x.device).reshape(b, c, n, t, a)
                 parts = dict(zip(contexts, v.unbind(1)))
                 v = guide_actions(parts["cond"], parts.get("no_text"), parts.get("no_image"), text_scale, image_scale)
-                x = sched.step(v, sched.timesteps[i], x).prev_sample
-                if i < num_inference_steps - 2:
+                x = sched.step(v, ts, x).prev_sample
+                x = self._step_end(callback, callback_names, i, ts, {"latents": x})["latents"]
+                if i < len(timesteps) - 1:
                     chunk = chunk.with_noisy_actions(rep(x), float(sched.sigmas[i + 1]))
                 bar.update()
         return x
 
-    def sample_future_image(self, evaluator, table, plans, noise, num_inference_steps, timestep_shift,
-                            text_scale, image_scale, action_scale) -> torch.Tensor:
-        """Denoise the (B, C, h, w) future-image noise after the clean ``plans`` (B, T, A); returns latents."""
-        config = self.model.config
-        b = noise.shape[0]
-        with_plan = ["cond"] + (["no_text"] if text_scale > 1 else []) + (["no_image"] if image_scale > 1 else [])
-        names = with_plan + (["no_action"] if action_scale > 1 else [])
-        # Append the clean plan to each context that conditions on it: one forward, new contexts base + i.
-        plans = plans.float().cpu()
+    def _future_chunk(self, evaluator, table, plans, noise, names, with_plan, t0):
+        """Append the clean plan to each context that conditions on it (one forward) and pack the noisy image
+        block of every (scene, context); returns (extended evaluator, chunk)."""
+        config, b = self.model.config, noise.shape[0]
         clean = pack([[clean_action_block(config, plans[i])] for i in range(b) for _ in with_plan], config,
                      prefix=evaluator.state, contexts=table.ids(with_plan))
         base = evaluator.state.num_contexts
         ext = evaluator.extend(self._place(evaluator, clean))
-        tokens = torch.stack([patchify(z, config.latent_patch_size)[0] for z in noise.cpu()])  # (B, n_tok, D)
-        grid = patchify(noise[0].cpu(), config.latent_patch_size)[1]
-        n_tok, d = tokens.shape[1:]
-        sched = make_scheduler(self.scheduler, num_inference_steps, timestep_shift, device=noise.device)
-        t0, seqs, ids = float(sched.sigmas[0]), [], []
+        seqs, ids = [], []
         for i in range(b):
             for j, name in enumerate(names):
                 block = noisy_image_block(config, noise[i].cpu(), t0)
@@ -197,24 +229,73 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
                 else:
                     seqs.append([block])
                     ids.append(base + i * len(with_plan) + j)
-        chunk = self._place(ext, pack(seqs, config, prefix=ext.state, contexts=ids))
-        x = tokens.to(noise.device)
+        return ext, self._place(ext, pack(seqs, config, prefix=ext.state, contexts=ids))
+
+    def sample_future_image(self, evaluator, table, plans, noise, num_inference_steps, timestep_shift, text_scale,
+                            image_scale, action_scale, callback=None, callback_names=()) -> torch.Tensor:
+        """Denoise the (B, C, h, w) future-image noise after the clean ``plans`` (B, T, A); returns latents."""
+        config, sched = self.model.config, self.scheduler
+        b, p, c = noise.shape[0], config.latent_patch_size, config.latent_channels
+        with_plan = ["cond"] + (["no_text"] if text_scale > 1 else []) + (["no_image"] if image_scale > 1 else [])
+        names = with_plan + (["no_action"] if action_scale > 1 else [])
+        timesteps = retrieve_timesteps(sched, num_inference_steps, timestep_shift, device=noise.device)
+        self._num_timesteps = len(timesteps)
+        ext, chunk = self._future_chunk(evaluator, table, plans.float().cpu(), noise, names, with_plan,
+                                        float(sched.sigmas[0]))
+        x = torch.stack([patchify(z, p)[0] for z in noise.cpu()]).to(noise.device)  # (B, n_tok, D)
+        grid = patchify(noise[0].cpu(), p)[1]
+        n_tok, d = x.shape[1:]
         rep = lambda x: x[:, None].expand(b, len(names), n_tok, d).reshape(-1, d)  # noqa: E731
-        with self.progress_bar(total=num_inference_steps - 1) as bar:
-            for i in range(num_inference_steps - 1):
+        as_latents = lambda x: torch.stack([unpatchify(xi, grid, p, c) for xi in x])  # noqa: E731
+        with self.progress_bar(total=len(timesteps)) as bar:
+            for i, ts in enumerate(timesteps):
+                if self.interrupt:
+                    break
                 v = ext.velocities(chunk).image.to(x.device).reshape(b, len(names), n_tok, d)
                 parts = dict(zip(names, v.unbind(1)))
                 v = guide_image(parts["cond"], parts.get("no_text"), parts.get("no_image"), parts.get("no_action"),
                                 text_scale, image_scale, action_scale)
-                x = sched.step(v, sched.timesteps[i], x).prev_sample
-                if i < num_inference_steps - 2:
+                x = sched.step(v, ts, x).prev_sample
+                if callback is not None:  # the callback sees (B, C, h, w) latents, as future_image_latents
+                    z = self._step_end(callback, callback_names, i, ts, {"future_image_latents": as_latents(x)})
+                    x = torch.stack([patchify(zi, p)[0] for zi in z["future_image_latents"]]).to(x.device)
+                if i < len(timesteps) - 1:
                     chunk = chunk.with_noisy_latents(rep(x), float(sched.sigmas[i + 1]))
                 bar.update()
-        c = config.latent_channels
-        return torch.stack([unpatchify(xi, grid, config.latent_patch_size, c) for xi in x])
+        return as_latents(x)
+
+    # ------------------------------------------------------------------------------------------------ inputs
+    def check_inputs(self, images, instruction, past_actions, scenes, settings: dict, output_type: str,
+                     generate_future_image: bool, future: dict, generator, latents, future_image_latents,
+                     callback_on_step_end, callback_on_step_end_tensor_inputs):
+        """Check every argument before any model work (``ValueError`` naming the argument).
+
+        Returns ``(request, settings, future, latents, future_image_latents, tensor_inputs)``: the per-scene
+        inputs (:class:`~.input_checks.VegaRequest`), the resolved planning and future-image settings, the
+        checked initial noises and the callback's tensor names.
+        """
+        config = self.model.config
+        settings = check_call_settings(settings, self.sampling_defaults, output_type)
+        future = check_future_settings(future, config, generate_future_image)
+        request = check_request(config, images, instruction, past_actions, scenes)
+        b, n = request.batch_size, settings["num_trajectories"]
+        check_generator(generator, b)
+        latents = check_noise("latents", latents, (b, n, config.action_horizon, config.action_dim))
+        shape = (b, *request.latent_shape(config))
+        future_image_latents = check_noise("future_image_latents", future_image_latents, shape)
+        names = check_callback(callback_on_step_end, callback_on_step_end_tensor_inputs, self._callback_tensor_inputs)
+        return request, settings, future, latents, future_image_latents, names
+
+    def prepare_latents(self, shape: tuple, generator, device, latents: torch.Tensor | None = None) -> torch.Tensor:
+        """Initial noise (t = 1) of ``shape`` on ``device``: ``latents`` when given (already checked), else drawn
+        from ``generator`` (one per scene allowed)."""
+        if latents is not None:
+            return latents.to(device=device, dtype=torch.float32)
+        return randn_tensor(shape, generator=generator, device=device, dtype=torch.float32)
 
     # -------------------------------------------------------------------------------------------------- call
     @torch.no_grad()
+    @replace_example_docstring(EXAMPLE_DOC_STRING)
     def __call__(self, images, instruction=None, num_inference_steps: int | None = None,
                  timestep_shift: float | None = None, text_guidance_scale: float | None = None,
                  image_guidance_scale: float | None = None, num_trajectories: int | None = None,
@@ -223,7 +304,8 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
                  future_num_inference_steps: int = 50, future_timestep_shift: float = 3.0,
                  future_text_guidance_scale: float = 4.0, future_image_guidance_scale: float = 2.0,
                  future_action_guidance_scale: float = 2.0, future_frame_index: int | None = None,
-                 sample_history_latents: bool = False, use_kv_cache: bool = True, return_dict: bool = True):
+                 sample_history_latents: bool = False, use_kv_cache: bool = True, return_dict: bool = True,
+                 callback_on_step_end=None, callback_on_step_end_tensor_inputs: list[str] | None = None):
         """Plan B scenes.
 
         Args:
@@ -234,14 +316,15 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
             instruction: a string (every scene), a list of B strings, or None (the default instruction).
                 Longer than ``config.max_instruction_tokens`` tokens: truncated, with a warning.
             num_inference_steps / timestep_shift: points of the shifted action grid (>= 2; N - 1 model
-                evaluations) and its shift s > 0 (20 and 3 in the paper).
+                evaluations) and its shift s > 0 (20 and 3 in the paper), set on ``self.scheduler``.
             text_guidance_scale / image_guidance_scale: nested action CFG (>= 1; 1 switches a stage off; 4 and
                 2 in the paper).
             num_trajectories: N plans per scene from independent noise, sharing one prefix (1).
                 These five and ``select``, when None, take the folder's ``sampling`` value, else the paper's
                 (:attr:`sampling_defaults`).
             past_actions: with ``config.history_actions="interleave"``: raw past deltas (B, K-1, 3) (or
-                (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose.
+                (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose;
+                :func:`vega_hf.past_actions_from_poses` computes them from the K past poses.
             generate_future_image: also generate the world-model frame after the chosen plan.
             generator: a torch.Generator or one per scene (draw order: history posterior when sampled,
                 action noise, future-image noise).
@@ -249,7 +332,7 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
             output_type: "np", "pt", "pil" (images as PIL) or "latent" (future image as model latents).
             select: ``select(scene, plans) -> int`` per scene; ``plans`` (N, T, 3) numpy poses; ``scene`` is
                 ``scenes[b]`` or {"index", "instruction", "images"}. Or "medoid": the plan closest on average
-                to the other N - 1 (:func:`~vega_hf.pipelines.vega.guidance.medoid_index`).
+                to the other N - 1 (:func:`~.guidance.medoid_index`).
             scenes: optional per-scene objects handed to ``select`` (e.g. a SceneGeometry for a scorer).
             future_image_latents: initial future-image noise (B, C, h, w) at the history latent size.
             future_num_inference_steps / future_timestep_shift: the image grid (50 points, shift 3).
@@ -260,34 +343,28 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
             use_kv_cache: False runs the no-cache reference (every token recomputed each step; tests and
                 benchmarks only).
             return_dict: False returns (trajectories, actions, selected_index, future_images).
+            callback_on_step_end: ``fn(pipe, step, timestep, tensors) -> dict`` after every denoising step
+                (or a diffusers ``PipelineCallback``); ``tensors`` holds those of
+                ``callback_on_step_end_tensor_inputs`` present in the loop: ``latents`` (B, N, T, A) in the
+                action loop, ``future_image_latents`` (B, C, h, w) in the image loop. Returned tensors replace
+                them. Setting ``pipe._interrupt = True`` stops denoising.
+            callback_on_step_end_tensor_inputs: default ``["latents"]``.
+
+        Examples:
         """
-        config, defaults = self.model.config, self.sampling_defaults
-        pick = lambda value, key: defaults[key] if value is None else value  # noqa: E731
-        num_inference_steps = check_steps("num_inference_steps", pick(num_inference_steps, "num_inference_steps"))
-        timestep_shift = check_positive("timestep_shift", pick(timestep_shift, "timestep_shift"))
-        s_text = check_scale("text_guidance_scale", pick(text_guidance_scale, "text_guidance_scale"))
-        s_img = check_scale("image_guidance_scale", pick(image_guidance_scale, "image_guidance_scale"))
-        num_trajectories = check_num_trajectories("num_trajectories", pick(num_trajectories, "num_trajectories"))
-        select = check_select(pick(select, "select"))
-        if select == "medoid":  # the built-in by name goes through the same per-scene path as any callable
-            select = _medoid_select
-        if output_type not in OUTPUT_TYPES:
-            raise ValueError(f"output_type: expected one of {list(OUTPUT_TYPES)}, got {output_type!r}")
-        if generate_future_image:
-            if config.world_model == "none":
-                raise ValueError("generate_future_image: this model has no world model (config.world_model='none')")
-            future_num_inference_steps = check_steps("future_num_inference_steps", future_num_inference_steps)
-            future_timestep_shift = check_positive("future_timestep_shift", future_timestep_shift)
-            f_scales = [check_scale(f"future_{k}_guidance_scale", v) for k, v in (
-                ("text", future_text_guidance_scale), ("image", future_image_guidance_scale),
-                ("action", future_action_guidance_scale))]
-        future_index = self._future_index(future_frame_index)
-        request = check_request(config, images, instruction, past_actions, scenes)
-        b, n, t, a = request.batch_size, num_trajectories, config.action_horizon, config.action_dim
-        check_generator(generator, b)
-        latents = check_noise("latents", latents, (b, n, t, a))
-        future_shape = (b, *request.latent_shape(config))
-        future_image_latents = check_noise("future_image_latents", future_image_latents, future_shape)
+        config = self.model.config
+        settings = dict(num_inference_steps=num_inference_steps, timestep_shift=timestep_shift, select=select,
+                        text_guidance_scale=text_guidance_scale, image_guidance_scale=image_guidance_scale,
+                        num_trajectories=num_trajectories)
+        future = dict(num_inference_steps=future_num_inference_steps, timestep_shift=future_timestep_shift,
+                      scales=(future_text_guidance_scale, future_image_guidance_scale, future_action_guidance_scale),
+                      frame_index=future_frame_index)
+        request, settings, future, latents, future_image_latents, names = self.check_inputs(
+            images, instruction, past_actions, scenes, settings, output_type, generate_future_image, future,
+            generator, latents, future_image_latents, callback_on_step_end, callback_on_step_end_tensor_inputs)
+        self._interrupt = False
+        b, n, t, a = request.batch_size, settings["num_trajectories"], config.action_horizon, config.action_dim
+        s_text, s_img, f_scales = settings["text_guidance_scale"], settings["image_guidance_scale"], future["scales"]
 
         # 1-2. History through the VAE once, prefix of every context prefilled once.
         hist_latents, hist_pixels = self.encode_history(request.frames, sample_history_latents, generator)
@@ -295,38 +372,32 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
         needed = set(act_ctx)
         if generate_future_image:
             needed |= {name for name, s in zip(("no_text", "no_image"), f_scales[:2]) if s > 1}
-        evaluator, table = self.prepare_prefix(request, hist_latents, hist_pixels, needed, future_index, use_kv_cache)
+        evaluator, table = self.prepare_prefix(request, hist_latents, hist_pixels, needed, future["index"],
+                                               use_kv_cache)
 
         # 3. Actions.
         device = self._execution_device
-        if latents is None:
-            latents = randn_tensor((b, n, t, a), generator=generator, device=device, dtype=torch.float32)
-        actions = self.sample_actions(evaluator, table, latents.to(device), [c for c in table.names if c in act_ctx],
-                                      num_inference_steps, timestep_shift, s_text, s_img).float().cpu()
+        latents = self.prepare_latents((b, n, t, a), generator, device, latents)
+        actions = self.sample_actions(evaluator, table, latents, [c for c in table.names if c in act_ctx],
+                                      settings["num_inference_steps"], settings["timestep_shift"], s_text, s_img,
+                                      callback_on_step_end, names).float().cpu()
         past = None if request.past_deltas is None else request.past_deltas[:, None]  # (B, 1, K-1, A): per plan
         trajectories = actions_to_plan(actions.double(), config, past)
+        scene_info = [request.scenes[i] if request.scenes[i] is not None else {
+            "index": i, "instruction": request.instructions[i] or config.default_instruction,
+            "images": request.frames[i]} for i in range(b)]
+        selected = choose_plans(settings["select"], scene_info, trajectories)
 
-        # 4. Best-of-N.
-        selected = torch.zeros(b, dtype=torch.long)
-        if select is not None:
-            for i in range(b):
-                scene = request.scenes[i] if request.scenes[i] is not None else {
-                    "index": i, "instruction": request.instructions[i] or config.default_instruction,
-                    "images": request.frames[i]}
-                selected[i] = _check_index(select(scene, trajectories[i].numpy()), n)
-
-        # 5. Future image after the chosen plan, reusing the cached prefix.
-        future = None
-        if generate_future_image:
-            noise = future_image_latents
-            if noise is None:
-                noise = randn_tensor(future_shape, generator=generator, device=device, dtype=torch.float32)
+        # 4. Future image after the chosen plan, reusing the cached prefix (skipped after an interrupt).
+        out_future = None
+        if generate_future_image and not self.interrupt:
+            noise = self.prepare_latents((b, *request.latent_shape(config)), generator, device, future_image_latents)
             chosen = actions[torch.arange(b), selected]
-            future = self.sample_future_image(evaluator, table, chosen, noise.to(device), future_num_inference_steps,
-                                              future_timestep_shift, *f_scales)
+            out_future = self.sample_future_image(evaluator, table, chosen, noise, future["num_inference_steps"],
+                                                  future["timestep_shift"], *f_scales, callback_on_step_end, names)
             if output_type != "latent":
-                pixels = vae_decode(self.vae, future.to(self.vae.device)).float()
-                future = self.image_processor.postprocess(pixels, output_type=output_type)
+                pixels = vae_decode(self.vae, out_future.to(self.vae.device)).float()
+                out_future = self.image_processor.postprocess(pixels, output_type=output_type)
         self.maybe_free_model_hooks()
 
         if output_type in ("np", "pil"):
@@ -334,31 +405,6 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
         else:
             trajectories = trajectories.float()
         if not return_dict:
-            return trajectories, actions, selected, future
+            return trajectories, actions, selected, out_future
         return VegaPipelineOutput(trajectories=trajectories, actions=actions, selected_index=selected,
-                                  future_images=future)
-
-    def _future_index(self, future_frame_index):
-        """The future step named in the prompt (``world_model="random_frame"`` only; else fixed or None)."""
-        config = self.model.config
-        if future_frame_index is None:
-            return config.action_horizon - 1 if config.world_model == "random_frame" else None
-        if isinstance(future_frame_index, bool) or not isinstance(future_frame_index, int) or not (
-                0 <= future_frame_index < config.action_horizon):
-            raise ValueError(f"future_frame_index: expected an integer in [0, {config.action_horizon}), "
-                             f"got {future_frame_index!r}")
-        if config.world_model != "random_frame":
-            raise ValueError(f"future_frame_index: only used with config.world_model='random_frame' (this model "
-                             f"predicts {config.world_model!r}); pass None")
-        return future_frame_index
-
-
-def _check_index(value, n: int) -> int:
-    try:
-        index = operator.index(value)
-    except TypeError:
-        raise ValueError(f"select: must return an integer plan index, got {type(value).__name__}") from None
-    if not 0 <= index < n:
-        raise ValueError(f"select: returned index {index}, expected 0 <= index < num_trajectories={n}")
-    return index
-
+                                  future_images=out_future)
