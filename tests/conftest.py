@@ -6,6 +6,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+# `vega_hf.commands.cli.main` sets torch's thread count for the command it runs; tests that call it in-process
+# keep the one thread set below for the rest of the session.
+os.environ.setdefault("VEGA_HF_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

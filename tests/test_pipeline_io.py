@@ -192,8 +192,9 @@ def test_cli_plan_from_folder_and_image_files(pipe, tmp_path, capsys):
     assert rc == 0 and "RANDOM" not in text and "4 image files" in text and "trajectory 0" in text
     with Image.open(fut) as im:
         assert im.size == (64, 32)
-    with pytest.raises(ValueError, match="--images"):
-        cli.main(["plan", "--pipeline", str(tmp_path / "pipe"), "--steps", "3"])
+    # A ValueError of the command is one line on stderr and exit status 2 (vega_hf.commands.cli.main).
+    assert cli.main(["plan", "--pipeline", str(tmp_path / "pipe"), "--steps", "3"]) == 2
+    assert capsys.readouterr().err.startswith("vega-hf plan: error: --images")
 
 
 def test_cli_plan_random_tiny_on_a_sim_scene(capsys):

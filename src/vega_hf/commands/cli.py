@@ -3,13 +3,20 @@
 Each sub-command lives in the module that owns its job; this file only dispatches. A sub-command module
 exposes ``add_arguments(parser)`` and ``main(args) -> int``; it is imported only when its command runs, so
 ``vega-hf --help`` stays fast and one broken optional dependency cannot break the other commands.
+
+Global options come before the command: ``vega-hf --threads 1 demo`` (or ``VEGA_HF_NUM_THREADS=1 vega-hf demo``;
+the default is in :func:`choose_num_threads`). A ``ValueError`` raised by a command (a bad argument, an input
+the model cannot take) is reported as one line, ``vega-hf COMMAND: error: ...``, with exit status 2, like
+argparse's own usage errors; any other exception keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from collections.abc import Mapping
 
 # command -> (module, help). Commands with their own sub-commands (sim, annotate, convert) define them in
 # their module's add_arguments.
@@ -22,10 +29,82 @@ COMMANDS = {
     "convert": ("vega_hf.commands.convert", "convert BAGEL-7B-MoT or Vega release checkpoints"),
 }
 
+THREADS_ENV = "VEGA_HF_NUM_THREADS"
+# Global options that take a value: the word after them is not the command.
+_GLOBAL_VALUE_OPTIONS = ("--threads",)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def choose_num_threads(option: int | None, env: Mapping[str, str], cpus: int, load1: float) -> int | None:
+    """The torch intra-op thread count for a command, or None to leave torch's own choice.
+
+    torch starts one OpenMP thread per core and its threads spin-wait for each other at every op, so on a
+    shared machine whose cores are busy with other work each op waits for a descheduled thread: the demo took
+    102 s with the default threads and 19 s with one thread (same output) on a 2-core box with one other busy
+    process. Hence, in order: ``--threads`` (``option``); the ``VEGA_HF_NUM_THREADS`` environment variable;
+    None when ``OMP_NUM_THREADS`` is set (the user already chose; torch reads it); else the idle cores,
+    ``max(1, min(cpus, cpus - round(load1)))``.
+
+    Args:
+        option: the ``--threads`` value, or None.
+        env: the environment (``os.environ``).
+        cpus: the cores this process may run on (``len(os.sched_getaffinity(0))``).
+        load1: the 1-minute load average (``os.getloadavg()[0]``).
+    Raises:
+        ValueError: ``VEGA_HF_NUM_THREADS`` is not a whole number >= 1.
+    """
+    if option is not None:
+        return option
+    text = env.get(THREADS_ENV, "").strip()
+    if text:
+        try:
+            return _positive_int(text)
+        except argparse.ArgumentTypeError as err:
+            raise ValueError(f"{THREADS_ENV}: {err}") from None
+    if env.get("OMP_NUM_THREADS", "").strip():
+        return None
+    return max(1, min(cpus, cpus - round(load1)))
+
+
+def _cpus_and_load() -> tuple[int, float]:
+    """(usable cores, 1-minute load average) of this machine; the load is 0 where the OS does not report it."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows: no affinity API
+        cpus = os.cpu_count() or 1
+    try:
+        load1 = os.getloadavg()[0]
+    except (AttributeError, OSError):  # Windows
+        load1 = 0.0
+    return cpus, load1
+
+
+def _apply_num_threads(option: int | None) -> None:
+    """Set torch's thread count for a command that runs (imports torch, so never for ``--help``)."""
+    cpus, load1 = _cpus_and_load()
+    threads = choose_num_threads(option, os.environ, cpus, load1)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The top-level parser; only the ``selected`` command's module is imported to add its arguments."""
     parser = argparse.ArgumentParser(prog="vega-hf", description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=_positive_int, default=None, metavar="N",
+                        help=f"torch CPU threads (default: ${THREADS_ENV}; else torch's own when $OMP_NUM_THREADS "
+                             "is set; else the idle cores: the usable cores minus the 1-minute load average, at "
+                             "least 1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
@@ -34,18 +113,40 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def selected_command(argv: list[str]) -> str | None:
+    """The command named in ``argv``: the first word that is neither an option nor a global option's value."""
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in _GLOBAL_VALUE_OPTIONS:
+            skip = True
+        elif not arg.startswith("-"):
+            return arg if arg in COMMANDS else None
+    return None
+
+
+def _one_line(err: Exception) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    selected = next((a for a in argv if not a.startswith("-")), None)
-    if selected not in COMMANDS:
-        selected = None
-    parser = build_parser(selected)
+    parser = build_parser(selected_command(argv))
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    try:
+        _apply_num_threads(args.threads)
+    except ValueError as err:
+        parser.error(str(err))
     module = importlib.import_module(COMMANDS[args.command][0])
-    return int(module.main(args) or 0)
+    try:
+        return int(module.main(args) or 0)
+    except ValueError as err:
+        print(f"vega-hf {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

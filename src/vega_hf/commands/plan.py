@@ -8,6 +8,24 @@ pipeline with RANDOM weights in memory (a real offline-trained BPE tokenizer, a 
 a tiny VegaModel) and, without ``--images``, plans a scene of InstructScene-Sim (``vega_hf.sim``) or, when the
 sim is not available, of synthetic frames. It shows the whole pipeline end to end; its plans mean nothing.
 Poses are printed in the current ego frame (x forward, y left, metres; heading counter-clockwise, degrees).
+
+A model trained with ``history_actions="interleave"`` (the embedded ``vega-sim`` one) also takes the ego's past
+motion over the 4 history frames, as one of (not both):
+
+- ``--past-poses``: 12 numbers, ``x y heading`` of each history frame, oldest first (metres, radians), in any
+  one frame, e.g. the current ego frame where the last pose is ``0 0 0``; converted with
+  :func:`vega_hf.utils.poses.past_actions_from_poses`.
+- ``--past-actions``: 9 numbers, the raw deltas ``dx dy dtheta`` from each history frame to the next, each in
+  the frame of the earlier pose, oldest first (metres, radians per 0.5 s).
+
+An ego driving straight at 10 m/s, either way::
+
+    vega-hf plan --pipeline src/vega_hf/assets/vega-sim --images t-1.5.png t-1.0.png t-0.5.png t0.png \\
+        --past-poses -15 0 0 -10 0 0 -5 0 0 0 0 0
+    vega-hf plan --pipeline src/vega_hf/assets/vega-sim --images t-1.5.png t-1.0.png t-0.5.png t0.png \\
+        --past-actions 5 0 0 5 0 0 5 0 0
+
+The folders of ``--output`` and ``--future-image`` are checked before planning, so a typo fails at once.
 """
 
 from __future__ import annotations
@@ -23,17 +41,29 @@ import numpy as np
 
 RANDOM_WEIGHTS_NOTE = ("NOTE: --random-tiny uses RANDOM weights: this trajectory is meaningless; it only shows that "
                        "the pipeline runs end to end.")
+PAST_POSES_EXAMPLE = "--past-poses -15 0 0 -10 0 0 -5 0 0 0 0 0"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = "Plan one scene from 4 front-camera frames (oldest first) and an instruction."
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter  # keep the example below on its own line
+    parser.epilog = ("A model trained with interleaved past actions (the embedded vega-sim one) also needs the\n"
+                     "ego's past motion, --past-poses or --past-actions. Driving straight at 10 m/s:\n"
+                     f"  vega-hf plan --pipeline DIR --images a.png b.png c.png d.png {PAST_POSES_EXAMPLE}")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--pipeline", metavar="DIR", help="a VegaPipeline folder (save_pretrained)")
     src.add_argument("--random-tiny", action="store_true", help="a tiny random-weight pipeline built in memory")
     parser.add_argument("--images", nargs="+", metavar="FILE", help="the history frames, oldest first (4)")
     parser.add_argument("--instruction", default=None, help="driving instruction (default: the model's default)")
-    parser.add_argument("--past-actions", nargs=9, type=float, metavar="D",
-                        help="3 past deltas 'dx dy dtheta' x 3 (m, m, rad per 0.5 s; models with interleaved "
-                             "past actions)")
+    past = parser.add_mutually_exclusive_group()
+    past.add_argument("--past-poses", nargs=12, type=float, metavar=("X", "Y", "HEADING") * 4,
+                      help="the ego's past motion as 'x y heading' of each of the 4 history frames, oldest first "
+                           "(m, m, rad; any one frame, e.g. the current ego frame where the last pose is 0 0 0); "
+                           "for models with interleaved past actions (example below)")
+    past.add_argument("--past-actions", nargs=9, type=float, metavar=("DX", "DY", "DTHETA") * 3,
+                      help="the ego's past motion as 3 deltas 'dx dy dtheta' from each history frame to the next, "
+                           "each in the frame of the earlier one, oldest first (m, m, rad per 0.5 s); instead of "
+                           "--past-poses (straight at 10 m/s: 5 0 0 5 0 0 5 0 0)")
     parser.add_argument("--num-trajectories", type=int, default=None,
                         help="plans to sample, all printed (default: the pipeline's setting, else 1)")
     parser.add_argument("--steps", type=int, default=None, help="points of the action grid (default: the "
@@ -127,7 +157,97 @@ def _format_plan(poses: np.ndarray, title: str) -> str:
     return "\n".join(lines)
 
 
+def _check_destination(path: str, option: str) -> None:
+    """Fail before planning, not after, when ``path`` cannot be written.
+
+    ``path`` must not be a folder or a read-only file, and a file must be creatable in the nearest existing
+    folder above it (missing folders in between are made when writing). Creating (and at once removing) a
+    temporary file is the only reliable test: ``os.access`` says yes to root even on a read-only mount."""
+    path = os.path.abspath(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{option}: {path!r} is a folder; give a file name")
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise ValueError(f"{option}: {path!r} exists and is not writable")
+    existing = os.path.dirname(path)
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        raise ValueError(f"{option}: cannot make the folder of {path!r}: {existing!r} is a file")
+    try:
+        tempfile.TemporaryFile(dir=existing).close()
+    except OSError as err:
+        raise ValueError(f"{option}: cannot write in the folder {existing!r} ({err.strerror or err})") from None
+
+
+def _check_image_extension(path: str, option: str) -> None:
+    """PIL picks the format from the extension: check it can write one before the image is generated."""
+    from PIL import Image
+
+    ext = os.path.splitext(path)[1].lower()
+    if Image.registered_extensions().get(ext) not in Image.SAVE:
+        raise ValueError(f"{option}: cannot write an image named {path!r} (extension {ext or 'missing'!r}); "
+                         "use e.g. .png")
+
+
+def past_actions_from_args(args, config) -> np.ndarray | None:
+    """The (3, 3) raw past deltas of ``--past-poses`` / ``--past-actions``, checked against what the model takes
+    (``config.history_actions``), or None for a model trained without past actions."""
+    given = next((name for name, value in (("--past-poses", args.past_poses), ("--past-actions", args.past_actions))
+                  if value is not None), None)
+    if config.history_actions == "none":
+        if given:
+            raise ValueError(f"{given}: this model was trained without past actions (history_actions='none'); "
+                             "leave it out")
+        return None
+    if given is None:
+        raise ValueError(f"this model takes the ego's past motion (history_actions={config.history_actions!r}): "
+                         "give --past-poses (x y heading of the 4 history frames, oldest first) or --past-actions "
+                         f"(3 deltas dx dy dtheta), e.g. {PAST_POSES_EXAMPLE} for driving straight at 10 m/s")
+    if config.num_history_frames != 4:
+        raise ValueError(f"{given}: takes the motion over 4 history frames; this model has "
+                         f"{config.num_history_frames}")
+    if args.past_poses is not None:
+        from ..utils.poses import past_actions_from_poses
+
+        return past_actions_from_poses(np.reshape(args.past_poses, (4, 3)))
+    return np.asarray(args.past_actions, dtype=np.float64).reshape(3, 3)
+
+
+def _model_config(args):
+    """The config of the model to plan with, read before its weights load so that a missing input fails at once."""
+    from ..models.vega.configuration_vega import VegaConfig
+
+    if args.random_tiny:
+        return VegaConfig.tiny()  # what random_tiny_pipeline builds
+    if not os.path.isfile(os.path.join(args.pipeline, "model_index.json")):
+        raise ValueError(f"--pipeline: {args.pipeline!r} is not a VegaPipeline folder (no model_index.json)")
+    try:
+        return VegaConfig.from_pretrained(args.pipeline, subfolder="model")
+    except OSError as err:
+        raise ValueError(f"--pipeline: cannot read the model config of {args.pipeline!r} ({err})") from None
+
+
+def _frames(args):
+    """(frames, description, sim scene or None) to plan."""
+    if args.images:
+        return _load_images(args.images), f"{len(args.images)} image files", None
+    if args.random_tiny:
+        return _scene_frames(args)
+    raise ValueError("--images: give the history frames (oldest first) when planning with --pipeline")
+
+
 def main(args) -> int:
+    # Everything that can fail cheaply fails before the model loads and plans.
+    if args.pipeline is not None and not os.path.isdir(args.pipeline):
+        raise ValueError(f"--pipeline: {args.pipeline!r} is not a folder")
+    if args.future_image:
+        _check_destination(args.future_image, "--future-image")
+        _check_image_extension(args.future_image, "--future-image")
+    if args.output:
+        _check_destination(args.output, "--output")
+    frames, where, scene = _frames(args)
+    past = past_actions_from_args(args, _model_config(args))
+
     import torch
 
     if args.random_tiny:
@@ -135,24 +255,14 @@ def main(args) -> int:
     else:
         from ..pipelines.vega.pipeline_vega import VegaPipeline
 
-        if not os.path.isdir(args.pipeline):
-            raise ValueError(f"--pipeline: {args.pipeline!r} is not a folder")
         pipe = VegaPipeline.from_pretrained(args.pipeline, dtype=getattr(torch, args.dtype))
+    config = pipe.model.config
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     pipe = pipe.to(device)
-    scene = None
-    if args.images:
-        frames, where = _load_images(args.images), f"{len(args.images)} image files"
-    elif args.random_tiny:
-        frames, where, scene = _scene_frames(args)
-    else:
-        raise ValueError("--images: give the history frames (oldest first) when planning with --pipeline")
-    past = None if args.past_actions is None else np.asarray(args.past_actions, dtype=np.float64).reshape(3, 3)
     generator = torch.Generator("cpu").manual_seed(args.seed)
     out = pipe(frames, args.instruction, num_inference_steps=args.steps, num_trajectories=args.num_trajectories,
                past_actions=past, generate_future_image=bool(args.future_image), generator=generator,
                future_num_inference_steps=args.future_steps, output_type="pil")
-    config = pipe.model.config
     print(f"Planned {where} with instruction: {args.instruction or config.default_instruction!r}")
     if args.random_tiny:
         print(RANDOM_WEIGHTS_NOTE)
@@ -164,6 +274,7 @@ def main(args) -> int:
         print(_format_plan(scene.default_future[:config.action_horizon],
                            f"sim expert future for its default intent ({scene.default_intent}), for comparison:"))
     if args.future_image:
+        os.makedirs(os.path.dirname(os.path.abspath(args.future_image)), exist_ok=True)
         out.future_images[0].save(args.future_image)
         print(f"wrote the predicted future front image to {args.future_image}")
     if args.output:
