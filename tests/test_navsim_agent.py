@@ -160,8 +160,13 @@ def test_module_imports_without_the_devkit():
 
 def test_hydra_yaml_targets_the_agent():
     cfg = yaml.safe_load(YAML.read_text())
-    assert cfg["_target_"] == "vega_hf.eval.navsim.agent.VegaAgent"
+    assert cfg["_target_"] == "vega_hf.VegaAgent"  # the public name, not a module path
+    import importlib
+
     import vega_hf.eval.navsim.agent as m
+
+    module, name = cfg["_target_"].rsplit(".", 1)  # as hydra's _locate resolves it: import, then getattr
+    assert getattr(importlib.import_module(module), name) is m.VegaAgent
 
     params = inspect.signature(m.VegaAgent.__init__).parameters
     assert {k for k in cfg if not k.startswith("_")} <= set(params)

@@ -37,7 +37,7 @@ _EXPORTS = {
     "PackedSequence": "models.vega.packing",
     "pack": "models.vega.packing",
     "VegaPipeline": "pipelines.vega.pipeline_vega",
-    "VegaPipelineOutput": "pipelines.vega.pipeline_vega",
+    "VegaPipelineOutput": "pipelines.vega.pipeline_output",
     "past_actions_from_poses": "utils.poses",
     "InstructScene": "data.instructscene",
     "InstructSceneSim": "sim.dataset",
@@ -62,7 +62,8 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only (names r
     from .models.vega.kv_cache import VegaKVCache
     from .models.vega.modeling_vega import VegaModel, VegaOutput, VegaPreTrainedModel
     from .models.vega.packing import Block, PackedSequence, pack
-    from .pipelines.vega.pipeline_vega import VegaPipeline, VegaPipelineOutput
+    from .pipelines.vega.pipeline_output import VegaPipelineOutput
+    from .pipelines.vega.pipeline_vega import VegaPipeline
     from .sim.dataset import InstructSceneSim
     from .sim.geometry import SceneGeometry
     from .sim.scene import generate_scene
@@ -82,9 +83,8 @@ def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'vega_hf' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value  # later lookups skip __getattr__
-    return value
+    # Not cached in globals(): the module (in sys.modules after the first use) stays the one source of truth.
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
 
 
 def __dir__():

@@ -2,7 +2,7 @@
 #   run_pdm_score.py 'hydra.searchpath=[pkg://vega_hf.navsim_configs]' agent=vega_agent \
 #       agent.pipeline_path=/path/to/vega-pipeline worker=sequential ...
 # Instructions by scene token need agent.annotations=FILE and agent.requires_scene=true.
-_target_: vega_hf.eval.navsim.agent.VegaAgent
+_target_: vega_hf.VegaAgent  # the public name: stays valid when modules move
 _convert_: all
 
 pipeline_path: ???
