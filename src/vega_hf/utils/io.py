@@ -1,9 +1,9 @@
 """Atomic file writing: nothing half-written is ever left at the destination path.
 
-Every writer goes through :func:`atomic_open` (or :func:`atomic_write_file` for libraries that write to a
-path themselves, such as safetensors' ``save_file``): it writes to a temporary file in the
-destination's folder (same filesystem, so the final ``os.replace`` is atomic), and removes the temporary on
-any error, so a crash leaves either the old file or the new one.
+The writers here share :func:`atomic_path` (:func:`atomic_open` for file objects, :func:`atomic_write_file` for
+libraries that write to a path themselves, such as safetensors' ``save_file``): each writes to a temporary file
+in the destination's folder (same filesystem, so the final ``os.replace`` is atomic) and removes it on any
+error, so a crash leaves either the old file or the new one.
 """
 
 from __future__ import annotations
@@ -13,6 +13,27 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+
+@contextmanager
+def atomic_path(path):
+    """Yield a temporary file name beside ``path`` (same folder, so the final ``os.replace`` is atomic); when the
+    block succeeds the file replaces ``path`` with ordinary 0644 permissions, on any error it is removed.
+
+    For writers that take a file name (e.g. ``safetensors.torch.save_file``); :func:`atomic_open` for file objects.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 @contextmanager
@@ -27,18 +48,8 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: st
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"mode must be 'wb' or 'w', got {mode!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode, encoding=encoding, newline=newline) as f:
-            yield f
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; give the file ordinary permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, mode, encoding=encoding, newline=newline) as f:
+        yield f
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
@@ -56,21 +67,10 @@ def atomic_write_text(path, text: str, encoding: str = "utf-8") -> Path:
 
 
 def atomic_write_file(path, write) -> Path:
-    """Run ``write(tmp_path)`` for a writer that takes a file name (e.g. ``safetensors.torch.save_file``), then
-    move the temporary file onto ``path``; on any error the temporary is removed and ``path`` is untouched."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    """Run ``write(tmp_path)`` for a writer that takes a file name, then move the result onto ``path``."""
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return Path(path)
 
 
 def write_json_atomic(path, data) -> Path:

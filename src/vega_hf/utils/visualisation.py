@@ -7,7 +7,6 @@ generated future image next to the true one. Camera and BEV conventions are the 
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -15,6 +14,7 @@ from PIL import Image, ImageDraw
 from ..sim.bev import INTENT_COLORS
 from ..sim.bev import _px as bev_pixels  # the BEV's ego-frame -> pixel map, shared so both agree
 from ..sim.camera import Camera
+from .io import atomic_open
 
 PLAN_COLORS = INTENT_COLORS
 BACKGROUND, TEXT = (24, 24, 28), (225, 225, 225)
@@ -120,18 +120,7 @@ def stack_panels(panels: list, header: str | None = None) -> Image.Image:
 
 
 def save_png(image: Image.Image, path) -> str:
-    """Write ``image`` as PNG atomically (temporary file in the same folder, then ``os.replace``)."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            image.save(f, format="PNG", optimize=True)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    """Write ``image`` as PNG atomically (:func:`vega_hf.utils.io.atomic_open`)."""
+    with atomic_open(path, "wb") as f:
+        image.save(f, format="PNG", optimize=True)
+    return os.fspath(path)
