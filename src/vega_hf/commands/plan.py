@@ -274,30 +274,23 @@ def main(args) -> int:
         print(_format_plan(scene.default_future[:config.action_horizon],
                            f"sim expert future for its default intent ({scene.default_intent}), for comparison:"))
     if args.future_image:
-        os.makedirs(os.path.dirname(os.path.abspath(args.future_image)), exist_ok=True)
-        out.future_images[0].save(args.future_image)
+        from PIL import Image
+
+        from ..utils.io import atomic_open
+
+        with atomic_open(args.future_image, "wb") as f:  # the format from the extension, checked above
+            out.future_images[0].save(f, format=Image.registered_extensions()[os.path.splitext(
+                args.future_image)[1].lower()])
         print(f"wrote the predicted future front image to {args.future_image}")
     if args.output:
         record = {"instruction": args.instruction or config.default_instruction,
                   "random_weights": bool(args.random_tiny), "trajectories": out.trajectories[0].tolist(),
                   "actions": out.actions[0].tolist(), "selected_index": chosen}
-        _write_json(args.output, record)
+        from ..utils.io import atomic_write_text
+
+        atomic_write_text(args.output, json.dumps(record, indent=2))
         print(f"wrote {args.output}")
     return 0
-
-
-def _write_json(path: str, record: dict) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".plan.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(record, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 if __name__ == "__main__":  # pragma: no cover
