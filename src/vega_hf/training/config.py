@@ -19,7 +19,9 @@ A recipe YAML has the sections below (every key optional; defaults = the paper's
 
 A section's dict is merged key by key over its base; ``model.config`` and the other free-form dicts are merged
 recursively. Command-line overrides use dotted keys with YAML values: ``training.max_steps=2``,
-``optim.betas=[0.9,0.99]``, ``model.config.world_model=none``. Unknown keys raise ``ValueError`` naming them.
+``optim.betas=[0.9,0.99]``, ``model.config.world_model=none``. Unknown keys raise ``ValueError`` naming them, and
+so does a value of the wrong type for its field (``optim.lr: [1, 2]``, ``training.max_steps: ten``, a bool for an
+integer, a mapping for a list): every field is checked against its annotation, naming what it takes.
 
 Batch terms: ``training.batch_size`` is the number of samples per process per optimiser step;
 ``gradient_accumulation_steps`` splits it into that many forward passes (each packs
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -148,7 +151,7 @@ class TrainingSection:
 @dataclass
 class OptimSection:
     lr: float = 2e-5
-    betas: tuple = (0.9, 0.95)
+    betas: tuple[float, float] = (0.9, 0.95)
     eps: float = 1e-15
     weight_decay: float = 0.0
     max_grad_norm: float = 1.0
@@ -192,9 +195,9 @@ class LoraSection:
     r: int = 16
     alpha: int = 32
     dropout: float = 0.0
-    experts: tuple = ("act", "gen")  # whose projections get adapters
-    modules: tuple = LORA_MODULES  # which projections of those experts
-    modules_to_save: tuple = ()  # other modules trained in full (e.g. act2embed, embed2act)
+    experts: tuple[str, ...] = ("act", "gen")  # whose projections get adapters
+    modules: tuple[str, ...] = LORA_MODULES  # which projections of those experts
+    modules_to_save: tuple[str, ...] = ()  # other modules trained in full (e.g. act2embed, embed2act)
 
     def validate(self):
         bad = [e for e in self.experts if e not in EXPERTS]
@@ -257,19 +260,21 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict, source: str | None = None) -> "TrainConfig":
-        unknown = sorted(set(data) - set(SECTIONS) - {"base"})
+        unknown = sorted(map(str, set(data) - set(SECTIONS) - {"base"}))
         if unknown:
             raise ValueError(f"unknown config section(s) {unknown}; expected {sorted(SECTIONS)}")
         sections = {}
         for name, section_cls in SECTIONS.items():
-            values = data.get(name) or {}
-            if not isinstance(values, dict):
-                raise ValueError(f"config section {name!r} must be a mapping, got {type(values).__name__}")
+            values = data.get(name)
+            if values is None:  # absent, or an empty `optim:` line
+                values = {}
+            if not isinstance(values, dict):  # `optim: 0` or `optim: []` is no empty section either
+                raise ValueError(f"config section {name!r} must be a mapping, got {_shown(values)}")
             types = {f.name: str(f.type) for f in dataclasses.fields(section_cls)}
             known = set(types)
-            bad = sorted(set(values) - known)
+            bad = sorted(f"{name}.{k}" for k in set(values) - known)
             if bad:
-                raise ValueError(f"unknown key(s) {[f'{name}.{k}' for k in bad]}; {name} takes {sorted(known)}")
+                raise ValueError(f"unknown key(s) {bad}; {name} takes {sorted(known)}")
             section = section_cls(**{k: _coerce(f"{name}.{k}", types[k], v) for k, v in values.items()})
             if hasattr(section, "validate"):
                 section.validate()
@@ -277,17 +282,83 @@ class TrainConfig:
         return cls(**sections, source=source)
 
 
+# ------------------------------------------------------------------------------------------- type checks
+# Every section field is checked against its annotation before any validate() compares it, so a list where a
+# number belongs is a ValueError naming the field, not a TypeError from deep inside validate() or the loop.
+
+_TAKES = {"float": "a number", "int": "an integer", "bool": "true or false", "str": "a string", "dict": "a mapping"}
+_PLURAL = {"float": "numbers", "int": "integers", "str": "strings"}
+_KINDS = {bool: "a boolean", int: "an integer", float: "a number", str: "the string", list: "a list", tuple: "a list",
+          dict: "a mapping"}
+
+
 def _coerce(name: str, type_name: str, value):
-    """YAML 1.1 reads ``1e-3`` as a string: turn numbers written as text into the field's number type."""
+    """``value`` checked against the field annotation ``type_name`` (``"int | None"``, ``"tuple[str, ...]"``,
+    ...) and converted where YAML leaves a number as text (YAML 1.1 reads ``1e-3`` as a string). Anything else
+    raises ``ValueError("<section.key> must be <what it takes>, got <what it got>")``."""
     base = type_name.replace(" | None", "")
-    try:
-        if base == "float" and isinstance(value, (str, int)) and not isinstance(value, bool):
-            return float(value)
-        if base == "int" and isinstance(value, str):
-            return int(value)
-    except ValueError:
-        raise ValueError(f"{name} must be a number ({base}), got {value!r}") from None
-    return value
+    nullable = base != type_name
+    if value is None and nullable:
+        return None
+    converted = _convert(name, base, value)
+    if converted is _WRONG:
+        quote = base == "str" and isinstance(value, bool)
+        hint = " (YAML reads yes/no/on/off as booleans: quote the word)" if quote else ""
+        raise ValueError(f"{name} must be {_takes(base)}{' or null' if nullable else ''}, got {_shown(value)}{hint}")
+    return converted
+
+
+_WRONG = object()  # _convert's answer for a value of the wrong type (None is a value: `ema.decay: null`)
+
+
+def _convert(name: str, base: str, value):
+    """``value`` as type ``base``, or ``_WRONG``; a tuple's bad element raises, naming ``name[i]``."""
+    if base.startswith("tuple["):
+        items = _tuple_items(base)
+        # A string is iterable too: `modules_to_save: act2embed` must not become a tuple of letters.
+        if not isinstance(value, (list, tuple)) or (items[-1] != "..." and len(value) != len(items)):
+            return _WRONG
+        types = [items[0]] * len(value) if items[-1] == "..." else items
+        return tuple(_coerce(f"{name}[{i}]", t, v) for i, (t, v) in enumerate(zip(types, value)))
+    if value is None or isinstance(value, bool) != (base == "bool"):  # bool is an int: `batch_size: true` is no 1
+        return _WRONG
+    if base in ("float", "int") and isinstance(value, str):
+        try:
+            value = float(value) if base == "float" else int(value)
+        except ValueError:
+            return _WRONG
+    if base == "float":
+        if not isinstance(value, (int, float)):
+            return _WRONG
+        try:
+            number = float(value)  # an int is a fine float ...
+        except OverflowError:  # ... unless it is an integer literal beyond any float
+            return _WRONG
+        return _WRONG if math.isnan(number) else number  # NaN passes every `lr <= 0` check
+    if base == "int":
+        return value if isinstance(value, int) else _WRONG  # 2.5 steps is no integer, nor 2.0 quietly
+    return value if isinstance(value, {"bool": bool, "str": str, "dict": dict}[base]) else _WRONG
+
+
+def _tuple_items(base: str) -> list[str]:
+    return [t.strip() for t in base[len("tuple["):-1].split(",")]
+
+
+def _takes(base: str) -> str:
+    """What a field of type ``base`` takes, in words."""
+    if not base.startswith("tuple["):
+        return _TAKES[base]
+    items = _tuple_items(base)
+    return f"a list of {_PLURAL[items[0]]}" if items[-1] == "..." else f"a list of {len(items)} {_PLURAL[items[0]]}"
+
+
+def _shown(value) -> str:
+    """``value`` with its YAML kind, shortened: ``a list [1, 2]``, ``the string 'ten'``, ``a boolean false``."""
+    if value is None:
+        return "null"
+    text = str(value).lower() if isinstance(value, bool) else repr(value)
+    text = text if len(text) <= 60 else text[:57] + "..."
+    return f"{_KINDS.get(type(value), type(value).__name__)} {text}"
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -311,10 +382,16 @@ def read_yaml(path, _seen: tuple = ()) -> dict:
         raise ValueError(f"config base chain loops: {' -> '.join(str(p) for p in (*_seen, path))}")
     if not path.is_file():
         raise ValueError(f"config: no such file {str(path)!r}")
-    data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        raise ValueError(f"config {str(path)!r} is not valid YAML: {_first_line(err)}") from None
     if not isinstance(data, dict):
         raise ValueError(f"config {str(path)!r} must hold a mapping at the top level")
     base = data.pop("base", None)
+    if base is not None and not isinstance(base, str):
+        raise ValueError(f"config {str(path)!r}: base must be a file name (a YAML next to this one), "
+                         f"got {_shown(base)}")
     if base:
         data = deep_merge(read_yaml(path.parent / base, (*_seen, path)), data)
     return data
@@ -332,11 +409,20 @@ def apply_overrides(data: dict, overrides) -> dict:
             raise ValueError(f"override {item!r}: expected section.key=value (e.g. training.max_steps=10)")
         node = out
         for part in parts[:-1]:
-            node = node.setdefault(part, {})
+            if node.get(part) is None:  # absent, or an empty `optim:` line in the YAML
+                node[part] = {}
+            node = node[part]
             if not isinstance(node, dict):
                 raise ValueError(f"override {item!r}: {part!r} is not a mapping")
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as err:
+            raise ValueError(f"override {item!r}: the value is not valid YAML: {_first_line(err)}") from None
     return out
+
+
+def _first_line(err: Exception) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
 def expand_env(data):

@@ -5,7 +5,9 @@ them into ``gradient_accumulation_steps`` packs, run ``model(pack, generator=g).
 synchronised on the last pack only), clip, step AdamW and the schedule, update the EMA. Every
 ``checkpoint_every`` steps: ``accelerator.save_state`` (model, optimiser, schedule, RNG) plus ``ema.safetensors``
 and ``train_state.json`` (step, epoch, batches consumed: the data position), the latter written last so only
-complete checkpoints are resumed. Resume: ``load_state`` + ``skip_first_batches`` over the consumed batches.
+complete checkpoints are resumed. Resume: ``load_state`` + ``skip_first_batches`` over the consumed batches; a
+checkpoint any part of which cannot be read or restored stops the run with a ``CheckpointError`` naming the file
+(on every process), since going on without it would not be the exact resume this loop promises.
 At the end: the EMA weights are exported as a ``VegaPipeline`` folder with a model card (:mod:`vega_hf.training.export`).
 """
 
@@ -22,7 +24,8 @@ from pathlib import Path
 
 import torch
 
-from .checkpointing import TrainState, checkpoint_dir, list_checkpoints, resolve_resume
+from .checkpointing import (CheckpointError, TrainState, check_readable, check_rng_restored, checkpoint_dir,
+                            list_checkpoints, read_rng_state, reading, resolve_resume)
 from .components import build_model, build_optimizer, build_scheduler, build_tokenizer, build_vae
 from .ema import EMA
 from .lora import apply_lora, count_parameters
@@ -129,11 +132,74 @@ class TrainingRun:
         return folder
 
     def load_checkpoint(self, folder: Path) -> None:
-        self.acc.load_state(str(folder))
-        self.state = TrainState.load(folder / "train_state.json")
-        if self.ema is not None:
-            self.ema.load(self._ema_file(folder))
+        """Restore every part of a checkpoint, or raise :class:`CheckpointError` naming the one that cannot be
+        read. Everything is checked before anything is restored, and every process stops together."""
+        folder = Path(folder)
+        state, rng = self._on_every_process(self._read_checkpoint, folder)
+        self._on_every_process(self._restore_checkpoint, folder, rng)
+        self.state = state
         logger.info("resumed from %s at step %d", folder, self.state.step)
+
+    def _read_checkpoint(self, folder: Path) -> tuple[TrainState, dict]:
+        """The training position and RNG states, after checking that the files ``load_state`` and the EMA will
+        read can be parsed (so a broken one is named, and nothing is half-restored)."""
+        from accelerate.utils import MODEL_NAME, OPTIMIZER_NAME, SAFE_MODEL_NAME, SCALER_NAME, SCHEDULER_NAME
+
+        state_file = folder / "train_state.json"
+        state = TrainState.load(state_file)
+        if state.batch_in_epoch > len(self.loader):
+            raise CheckpointError(f"{state_file}: batch_in_epoch {state.batch_in_epoch} is past the end of an epoch "
+                                  f"of {len(self.loader)} batches, so the data position cannot be resumed (the data "
+                                  "or training.batch_size changed since this checkpoint); start over with "
+                                  "training.resume=none")
+        rng = read_rng_state(self._rng_file(folder))
+        files = {}
+        if not self.sharded:  # FSDP and DeepSpeed keep weights and optimiser in layouts of their own
+            model = folder / f"{SAFE_MODEL_NAME}.safetensors"
+            legacy = folder / f"{MODEL_NAME}.bin"  # load_state's fallback when there is no safetensors file
+            files[legacy if not model.exists() and legacy.exists() else model] = "model weights"
+            files[folder / f"{OPTIMIZER_NAME}.bin"] = "optimiser state"
+        if self.acc.distributed_type.name != "DEEPSPEED":  # the DeepSpeed engine saves its own schedule
+            files[folder / f"{SCHEDULER_NAME}.bin"] = "learning-rate schedule state"
+        if self.acc.scaler is not None:
+            files[folder / SCALER_NAME] = "fp16 gradient scaler state"
+        if self.ema is not None:
+            files[self._ema_file(folder)] = "EMA weights"
+        for path, what in files.items():
+            check_readable(path, what)
+        return state, rng
+
+    def _restore_checkpoint(self, folder: Path, rng: dict) -> None:
+        try:
+            self.acc.load_state(str(folder))
+        except Exception as err:  # a part that parsed but does not fit (e.g. other shapes), or a sharded layout
+            raise CheckpointError(f"{folder}: accelerate's load_state failed ({type(err).__name__}: "
+                                  f"{str(err).strip()[:300]})") from err
+        check_rng_restored(self._rng_file(folder), rng)
+        if self.ema is not None:
+            with reading(self._ema_file(folder), "EMA weights"):
+                self.ema.load(self._ema_file(folder))
+
+    def _rng_file(self, folder: Path) -> Path:
+        from accelerate.utils import RNG_STATE_NAME
+
+        return folder / f"{RNG_STATE_NAME}_{self.acc.process_index}.pkl"
+
+    def _on_every_process(self, fn, folder: Path, *args):
+        """``fn(folder, *args)``; when it raises :class:`CheckpointError` on any process it raises on all of them
+        (a process that went on alone would wait forever in the first collective)."""
+        result, error = None, None
+        try:
+            result = fn(folder, *args)
+        except CheckpointError as err:
+            error = err
+        failed = int(self.acc.reduce(torch.tensor([float(error is not None)], device=self.acc.device), "sum").item())
+        if error is not None:
+            raise error
+        if failed:
+            raise CheckpointError(f"{folder}: {failed} other process(es) could not resume from this checkpoint "
+                                  "(their errors name the files)")
+        return result
 
     # --------------------------------------------------------------------------------------------- steps
     def train_step(self, batch: list[dict]) -> dict:
