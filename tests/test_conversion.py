@@ -209,9 +209,10 @@ def test_output_folder_rules(tmp_path):
     _convert("bagel", src, tmp_path / "out")
     with pytest.raises(ValueError, match="already exists"):
         _convert("bagel", src, tmp_path / "out")
-    (tmp_path / "out" / "stale.txt").write_text("old")
-    _convert("bagel", src, tmp_path / "out", overwrite=True)
-    assert not (tmp_path / "out" / "stale.txt").exists() and (tmp_path / "out" / "model_index.json").exists()
+    (tmp_path / "out" / "vae" / "config.json").write_text("old")  # an earlier output, edited: replaced whole
+    _convert("bagel", src, tmp_path / "out", overwrite=True)  # (a foreign file is refused: test_hostile_conversion)
+    assert (tmp_path / "out" / "vae" / "config.json").read_text() != "old"
+    assert (tmp_path / "out" / "model_index.json").exists()
     with pytest.raises(ValueError, match="not a folder"):
         _convert("bagel", tmp_path / "nope", tmp_path / "out2")
     with pytest.raises(ValueError, match="dtype must be"):

@@ -19,6 +19,16 @@ def _override(text: str) -> tuple[str, object]:
         return key, value  # a bare string
 
 
+def _overrides(pairs: list[tuple[str, object]]) -> dict:
+    """The ``--set`` pairs as a dict; a key given twice is an error (the last would silently win)."""
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"--set {key} is given twice ({out[key]!r} and {value!r}); give it once")
+        out[key] = value
+    return out
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--src", required=True, help="release folder (ema.safetensors, ae.safetensors, *_config.json, "
                                                  "tokenizer files)")
@@ -30,7 +40,11 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="largest output shard file (memory does not depend on it: tensors stream one at a time)")
     p.add_argument("--set", dest="overrides", action="append", type=_override, default=[], metavar="KEY=VALUE",
                    help="override a VegaConfig field, e.g. --set vae_image_max_size=256 (repeatable)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out folder that an earlier conversion wrote (anything else, or a "
+                        "folder holding --src, is refused)")
+    p.add_argument("--allow-non-finite", action="store_true",
+                   help="convert tensors holding NaN / infinite values (with a warning) instead of refusing them")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,7 +64,8 @@ def main(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     kwargs = dict(weights=args.weights, dtype=args.dtype, max_shard_size=args.max_shard_size,
-                  overrides=dict(args.overrides), overwrite=args.overwrite)
+                  overrides=_overrides(args.overrides), overwrite=args.overwrite,
+                  allow_non_finite=args.allow_non_finite)
     if args.release == "bagel":
         result = convert_bagel(args.src, args.out, act_sizes=(args.act_hidden_size, args.act_intermediate_size),
                                seed=args.seed, **kwargs)

@@ -7,7 +7,8 @@
 
 Modules: :mod:`.keys` (rename tables), :mod:`.checkpoint` (streaming safetensors I/O), :mod:`.vae` (FLUX BFL
 -> diffusers), :mod:`.tokenizer` (action markers), :mod:`.release` (release folder -> VegaConfig),
-:mod:`.convert` (the end-to-end streaming conversion), :mod:`.bagel` / :mod:`.vega` (the two commands).
+:mod:`.convert` (the end-to-end streaming conversion), :mod:`.output` (the ``--out`` folder: what a
+conversion may replace or delete), :mod:`.bagel` / :mod:`.vega` (the two commands).
 """
 
 from .bagel import convert_bagel

@@ -1,4 +1,4 @@
-"""Streaming safetensors I/O for conversion: lazy reading, shard-by-shard writing, atomic output folders.
+"""Streaming safetensors I/O for conversion: lazy reading, shard-by-shard writing, input checks.
 
 Memory model: :class:`SafetensorsReader` hands out one tensor at a time (``safe_open``; headers give names,
 shapes and dtypes without reading data); :class:`ShardedWriter` knows every shard's header from the plan and
@@ -7,22 +7,27 @@ therefore about the largest tensor (twice for one that is reshaped or cast), ind
 and never the whole checkpoint; ``max_shard_size`` only bounds file sizes. :class:`LiveBytes` counts the
 bytes of tracked tensors that are still alive (weak references), which is how the tests show that bound.
 (The source files are memory-mapped: pages already read stay resident as reclaimable page cache.)
+
+Inputs are checked, naming the file or tensor: a file that is not complete safetensors (truncated download,
+another format), an index whose ``weight_map`` points outside its folder, and float tensors holding NaN or
+infinite values (:func:`check_finite`; refused unless the caller allows them).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
-import shutil
 import struct
-import tempfile
 import weakref
-from contextlib import ExitStack, contextmanager
-from pathlib import Path
+from contextlib import ExitStack
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
+
+logger = logging.getLogger(__name__)
 
 _DTYPES = {"BF16": torch.bfloat16, "F16": torch.float16, "F32": torch.float32, "F64": torch.float64,
            "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
@@ -87,31 +92,35 @@ class SafetensorsReader:
         self.meter = meter
         self._stack = ExitStack()
         self._where: dict[str, object] = {}
+        self._file: dict[str, Path] = {}
 
     @classmethod
     def from_path(cls, path, meter: LiveBytes | None = None) -> "SafetensorsReader":
         """A ``.safetensors`` file, or a ``*.safetensors.index.json`` (its shards are read)."""
-        path = Path(path)
-        if path.name.endswith(".index.json"):
-            with open(path) as fh:
-                weight_map = json.load(fh).get("weight_map")
-            if not isinstance(weight_map, dict) or not weight_map:
-                raise ValueError(f"{path} has no 'weight_map'")
-            return cls([path.parent / f for f in sorted(set(weight_map.values()))], meter)
-        return cls([path], meter)
+        return cls(weight_files(path), meter)
 
     def __enter__(self) -> "SafetensorsReader":
-        for f in self.files:
-            handle = self._stack.enter_context(safe_open(str(f), framework="pt"))
-            for key in handle.keys():
-                if key in self._where:
-                    raise ValueError(f"tensor {key!r} appears in more than one weights file")
-                self._where[key] = handle
+        try:
+            for f in self.files:
+                try:
+                    handle = self._stack.enter_context(safe_open(str(f), framework="pt"))
+                except SafetensorError as err:  # its message names no file
+                    raise ValueError(f"{f} is not a complete safetensors file ({err}): a truncated download or "
+                                     "another format; download it again") from None
+                for key in handle.keys():
+                    if key in self._where:
+                        raise ValueError(f"tensor {key!r} appears in more than one weights file "
+                                         f"({self._file[key]} and {f})")
+                    self._where[key], self._file[key] = handle, f
+        except BaseException:
+            self.__exit__()
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
         self._stack.close()
         self._where.clear()
+        self._file.clear()
 
     def keys(self) -> list[str]:
         return list(self._where)
@@ -125,11 +134,73 @@ class SafetensorsReader:
             raise ValueError(f"tensor {key!r} has unsupported dtype {code}")
         return _DTYPES[code]
 
+    def file_of(self, key: str) -> Path:
+        """The file that holds tensor ``key``."""
+        return self._file[key]
+
     def get(self, key: str) -> torch.Tensor:
         if key not in self._where:
             raise KeyError(key)
         t = self._where[key].get_tensor(key)
         return self.meter.track(t) if self.meter is not None else t
+
+
+def _stays_inside(name) -> bool:
+    """Whether ``name`` is a relative path that stays in its folder (no root, drive, backslash or ``..``)."""
+    if not isinstance(name, str) or "\\" in name or PureWindowsPath(name).drive:
+        return False
+    path = PurePosixPath(name)
+    return bool(path.parts) and not path.is_absolute() and ".." not in path.parts
+
+
+def weight_files(path) -> list[Path]:
+    """The safetensors files behind ``path``: itself, or the shards a ``*.safetensors.index.json`` names.
+
+    Every ``weight_map`` entry must be a relative path inside the index's folder (no absolute path, no
+    ``..``): an index is data from a download and must not make the converter read files elsewhere. The
+    check is on the names, not on resolved links, so a Hugging Face cache snapshot (links into ``blobs/``)
+    still converts.
+    """
+    path = Path(path)
+    if not path.name.endswith(".index.json"):
+        return [path]
+    try:
+        with open(path) as fh:
+            weight_map = json.load(fh).get("weight_map")
+    except (OSError, ValueError, AttributeError) as err:
+        raise ValueError(f"{path} is not a safetensors index (a JSON object with a 'weight_map'): {err}") from None
+    if not isinstance(weight_map, dict) or not weight_map:
+        raise ValueError(f"{path} has no 'weight_map'")
+    for key, name in weight_map.items():
+        if not _stays_inside(name):
+            raise ValueError(f"{path}: weight_map entry {key!r} -> {name!r} is not a file inside {path.parent} "
+                             "(expected a relative file name such as 'model-00001-of-00004.safetensors')")
+    return [path.parent / f for f in sorted(set(weight_map.values()))]
+
+
+def count_non_finite(tensor: torch.Tensor, chunk: int = 1 << 24) -> int:
+    """NaN and infinite values in a float tensor (0 for other dtypes), counted in chunks so the check needs
+    a small buffer, not one of the tensor's size."""
+    if not tensor.is_floating_point():
+        return 0
+    flat = tensor.reshape(-1)
+    return sum(int((~torch.isfinite(flat[i:i + chunk])).sum()) for i in range(0, flat.numel(), chunk))
+
+
+def check_finite(tensor: torch.Tensor, name: str, file, allow: bool = False, when: str = "") -> int:
+    """Refuse a tensor with NaN / infinite values, naming it and its file; with ``allow`` only warn.
+
+    A NaN weight makes every output NaN, and it would otherwise surface only when the converted model is
+    first run. ``when`` says at which step they appeared (e.g. after a cast). Returns the count found.
+    """
+    bad = count_non_finite(tensor)
+    if bad:
+        what = f"tensor {name!r} of {file} has {bad} NaN / infinite values (of {tensor.numel()}){when}"
+        if not allow:
+            raise ValueError(f"{what}: the checkpoint is damaged (download it again), or pass "
+                             "--allow-non-finite to convert it as it is")
+        logger.warning("%s; converted anyway (--allow-non-finite)", what)
+    return bad
 
 
 def plan_shards(entries: list[tuple[str, int]], max_shard_bytes: int) -> list[list[str]]:
@@ -242,31 +313,3 @@ def write_json(path, data) -> None:
         json.dump(data, fh, indent=2, sort_keys=True)
         fh.write("\n")
     os.replace(tmp, path)
-
-
-@contextmanager
-def atomic_directory(out, overwrite: bool = False):
-    """Yield a temporary sibling folder that becomes ``out`` only if the block succeeds.
-
-    On any error the temporary folder is removed and ``out`` is untouched. An existing ``out`` is an error
-    unless ``overwrite`` (it is then replaced after the new folder is complete).
-    """
-    out = Path(out).resolve()
-    if out.exists() and not overwrite:
-        raise ValueError(f"--out {out} already exists; choose a new folder or pass --overwrite")
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / out.name)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)

@@ -7,7 +7,12 @@ Output folder (diffusers pipeline layout)::
     OUT/vae/                  diffusers AutoencoderKL (FLUX), converted from ae.safetensors
     OUT/scheduler/            the pipeline's flow-matching scheduler config
     OUT/tokenizer/            the Qwen2 tokenizer with <|action_start|> / <|action_end|>
-    OUT/conversion.json       provenance: source files, layout, fresh / dropped tensors, table deviations
+    OUT/conversion.json       provenance: source files, layout, fresh / dropped tensors, table deviations, and
+                              the list of files written (what marks OUT as replaceable by --overwrite)
+
+The folder is built beside OUT and moved into place whole (:mod:`.output` says what a conversion may
+delete). Every release tensor is checked on the way: NaN / infinite values are refused, naming the tensor,
+unless ``allow_non_finite``.
 
 Fresh tensors (BAGEL has no act expert) follow the core model's ``_init_weights``: Linear weights
 normal(0, ``initializer_range`` = 0.02), biases zero, RMSNorm weights one, the 1-D sin-cos action position
@@ -25,8 +30,9 @@ from torch import nn
 
 from ..models.vega.embeddings import VegaPositionTable
 from ..models.vega.modeling_vega import VegaModel
-from .checkpoint import LiveBytes, SafetensorsReader, ShardedWriter, atomic_directory, write_json
+from .checkpoint import LiveBytes, SafetensorsReader, ShardedWriter, check_finite, weight_files, write_json
 from .keys import Plan, apply_transform, build_plan
+from .output import RECORD, atomic_directory, list_files
 from .pipeline_folder import write_pipeline_files
 from .release import build_config, find_release_files, llm_fields, read_json
 from .tokenizer import add_action_tokens, load_release_tokenizer
@@ -77,25 +83,36 @@ def fresh_tensor(model: VegaModel, name: str, shape, generator: torch.Generator)
     raise ValueError(f"no documented fresh initialisation for {name} ({type(module).__name__})")
 
 
-def _check_paths(src: Path, out: Path) -> None:
-    src, out = src.resolve(), Path(out).resolve()
+def _check_paths(files, out: Path) -> None:
+    """``--out`` is replaced as a whole (with ``--overwrite``): it must not be ``--src``, lie inside it, or
+    contain it or any input file (an absolute ``--weights``, the shards of an index)."""
+    src, out = files.root.resolve(), Path(out).resolve()
     if out == src or src in out.parents:
         raise ValueError(f"--out {out} must not be --src or inside it")
+    if out in src.parents:
+        raise ValueError(f"--out {out} contains --src {src}: replacing --out would delete the release; choose "
+                         "an --out outside it")
+    inputs = [files.vae, files.llm_config, files.vit_config, files.weights, *weight_files(files.weights)]
+    for path in inputs:
+        if out in Path(path).resolve().parents:
+            raise ValueError(f"--out {out} contains the input file {path}: choose an --out outside it")
 
 
 def convert_release(src, out, layout: str, *, weights: str | None = None, dtype=None,
                     max_shard_size: int | str = "2GB", act_sizes: tuple[int, int] | None = None,
                     overrides: dict | None = None, seed: int = 0, overwrite: bool = False,
-                    meter: LiveBytes | None = None) -> ConversionResult:
+                    allow_non_finite: bool = False, meter: LiveBytes | None = None) -> ConversionResult:
     """Convert a BAGEL-7B-MoT (``layout="bagel"``) or Vega release (``"vega"``) folder into ``out``.
 
     Reads only headers until every check passed (config, one-to-one key plan, tokenizer ids); then streams
     tensor by tensor (one in memory at a time) into shards of at most ``max_shard_size`` inside a temporary
     folder that becomes ``out`` at the end. ``dtype``: output dtype (default: the release's, bf16 for BAGEL).
+    ``overwrite``: replace an existing ``out`` that an earlier conversion wrote (nothing else is replaced).
+    ``allow_non_finite``: convert NaN / infinite tensors with a warning instead of refusing them.
     ``meter`` counts live tensor bytes.
     """
     files = find_release_files(src, weights)
-    _check_paths(files.root, Path(out))
+    _check_paths(files, Path(out))
     out_dtype = resolve_dtype(dtype)
     meter = meter or LiveBytes()
     tokenizer = load_release_tokenizer(files.root)
@@ -122,14 +139,16 @@ def convert_release(src, out, layout: str, *, weights: str | None = None, dtype=
             writer = ShardedWriter(model_dir, [(k, s, out_dtype) for k, s in target.items()], max_shard_size)
             result = ConversionResult(out=Path(out).resolve(), config=config, plan=plan, total_bytes=writer.total_size)
             try:
-                _stream_model(reader, writer, model, target, plan, out_dtype, seed, meter, result)
+                _stream_model(reader, writer, model, target, plan, out_dtype, seed, meter, result,
+                              allow_non_finite)
             except BaseException:
                 writer.abort()
                 raise
             result.shard_files = writer.close()
-            convert_flux_vae(files.vae, tmp / "vae")
+            convert_flux_vae(files.vae, tmp / "vae", allow_non_finite=allow_non_finite)
             write_pipeline_files(tmp, config, tokenizer)
-            write_json(tmp / "conversion.json", _provenance(files, layout, plan, result, seed, out_dtype))
+            record = _provenance(files, layout, plan, result, seed, out_dtype)
+            write_json(tmp / RECORD, {**record, "files": list_files(tmp)})  # last: it marks a whole output
         result.peak_live_bytes = meter.peak
     for name, dev in result.table_deviation.items():
         if dev > TABLE_TOLERANCE:
@@ -139,14 +158,19 @@ def convert_release(src, out, layout: str, *, weights: str | None = None, dtype=
 
 
 def _stream_model(reader, writer, model, target, plan: Plan, dtype, seed: int, meter: LiveBytes,
-                  result: ConversionResult) -> None:
-    """Write every model tensor in state-dict order: renamed from the release, or fresh (seeded)."""
+                  result: ConversionResult, allow_non_finite: bool = False) -> None:
+    """Write every model tensor in state-dict order: renamed from the release (checked finite), or fresh."""
     generator = torch.Generator().manual_seed(seed)
     for name, shape in target.items():
         module = model.get_submodule(name.rpartition(".")[0])
         if name in plan.renames:
             rename = plan.renames[name]
-            tensor = apply_transform(rename, reader.get(rename.source), shape).to(dtype)
+            source, file = reader.get(rename.source), reader.file_of(rename.source).name
+            found = check_finite(source, rename.source, file, allow_non_finite)
+            tensor = apply_transform(rename, source, shape).to(dtype)
+            if tensor.dtype != source.dtype and not found:  # a narrower dtype (fp16) can overflow to inf
+                check_finite(tensor, rename.source, file, allow_non_finite, when=f" after the cast to {dtype}")
+            del source
             if isinstance(module, VegaPositionTable):  # a copied sin-cos table: check the conventions agree
                 result.table_deviation[name] = float((tensor.float() - module.compute_table()).abs().max())
         else:

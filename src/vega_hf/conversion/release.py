@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
+from itertools import islice
 from pathlib import Path
 
 from ..models.vega.configuration_vega import VegaConfig
@@ -56,8 +58,12 @@ def find_release_files(src, weights: str | None = None) -> ReleaseFiles:
 
 
 def read_json(path) -> dict:
-    with open(path) as fh:
-        data = json.load(fh)
+    """A JSON object from ``path``; a parse error names the file (``json`` alone says only the line)."""
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except ValueError as err:
+        raise ValueError(f"{path} is not valid JSON: {err}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a JSON object")
     return data
@@ -67,6 +73,15 @@ def _need(data: dict, key: str, where: str):
     if key not in data:
         raise ValueError(f"{where} has no {key!r}")
     return data[key]
+
+
+def _need_int(data: dict, key: str, where: str) -> int:
+    """A positive whole number (the sizes this module computes with: a string or 0 would fail as a
+    TypeError / ZeroDivisionError that names nothing)."""
+    value = _need(data, key, where)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{where}: {key} must be a whole number >= 1, got {value!r}")
+    return value
 
 
 def _square_side(rows: int, what: str) -> int:
@@ -85,7 +100,7 @@ def _shape(shapes: dict, key: str) -> tuple[int, ...]:
 def llm_fields(llm: dict) -> dict:
     """VegaConfig fields of a Qwen2 ``llm_config.json`` (the und / gen expert geometry)."""
     w = "llm_config.json"
-    hidden, heads = _need(llm, "hidden_size", w), _need(llm, "num_attention_heads", w)
+    hidden, heads = _need_int(llm, "hidden_size", w), _need_int(llm, "num_attention_heads", w)
     rope = llm.get("rope_parameters") or {}
     theta = llm.get("rope_theta", rope.get("rope_theta"))
     if theta is None:
@@ -101,7 +116,7 @@ def llm_fields(llm: dict) -> dict:
         head_dim=llm.get("head_dim") or hidden // heads,
         rope_parameters={"rope_type": "default", "rope_theta": float(theta)},
         max_position_embeddings=llm.get("max_position_embeddings", 32768),
-        rms_norm_eps=llm.get("rms_norm_eps", 1e-6), vocab_size=_need(llm, "vocab_size", w),
+        rms_norm_eps=llm.get("rms_norm_eps", 1e-6), vocab_size=_need_int(llm, "vocab_size", w),
         hidden_act=llm.get("hidden_act", "silu"), initializer_range=llm.get("initializer_range", 0.02),
         tie_word_embeddings=False)  # BAGEL unties lm_head whatever the JSON says
 
@@ -112,9 +127,9 @@ def vision_fields(vit: dict) -> dict:
     if vit.get("num_channels", 3) != 3:
         raise ValueError("vit_config.json: num_channels must be 3 (RGB)")
     return dict(hidden_size=_need(vit, "hidden_size", w), intermediate_size=_need(vit, "intermediate_size", w),
-                num_hidden_layers=_need(vit, "num_hidden_layers", w) - 1,
-                num_attention_heads=_need(vit, "num_attention_heads", w), image_size=_need(vit, "image_size", w),
-                patch_size=_need(vit, "patch_size", w), hidden_act=vit.get("hidden_act", "gelu_pytorch_tanh"),
+                num_hidden_layers=_need_int(vit, "num_hidden_layers", w) - 1,
+                num_attention_heads=_need(vit, "num_attention_heads", w), image_size=_need_int(vit, "image_size", w),
+                patch_size=_need_int(vit, "patch_size", w), hidden_act=vit.get("hidden_act", "gelu_pytorch_tanh"),
                 layer_norm_eps=vit.get("layer_norm_eps", 1e-6), vision_use_head=False)
 
 
@@ -159,8 +174,105 @@ def build_config(llm: dict, vit: dict, shapes: dict[str, tuple[int, ...]], vae_c
                       action_dim=_shape(shapes, "act2embed.weight")[1])
     act_hidden, act_mlp = act_sizes or PAPER_ACT_SIZES
     fields["act_config"] = {"hidden_size": act_hidden, "intermediate_size": act_mlp}
-    for key in overrides or {}:
-        if not hasattr(VegaConfig(), key):
-            raise ValueError(f"override {key!r} is not a VegaConfig field")
-    fields.update(overrides or {})
-    return VegaConfig(**fields)
+    overrides = dict(overrides or {})
+    defaults = VegaConfig()
+    for key, value in overrides.items():
+        if not hasattr(defaults, key):
+            raise ValueError(f"--set {key}: {key!r} is not a VegaConfig field")
+        _check_override_type(key, value, getattr(defaults, key))
+    base = dict(fields)
+    fields.update(overrides)
+    check_layer_counts(fields, shapes, overrides)
+    return _config(fields, overrides, base)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_override_type(key: str, value, default) -> None:
+    """An override of a plain field (number, bool, string) must have the default's kind: VegaConfig's own
+    checks would otherwise fail as a TypeError that names no field, or pass a string through. ``null`` is
+    left to VegaConfig (some fields take None)."""
+    if value is None:
+        return
+    for kind, test, word in ((bool, lambda v: isinstance(v, bool), "true or false"),
+                             (int, _is_number, "a number"), (float, _is_number, "a number"),
+                             (str, lambda v: isinstance(v, str), "a string")):
+        if isinstance(default, kind):
+            if not test(value):
+                raise ValueError(f"--set {key}: expected {word} like the default {default!r}, got {value!r}")
+            return
+
+
+def _config(fields: dict, overrides: dict, base: dict) -> VegaConfig:
+    """``VegaConfig(**fields)``; when it refuses a value and overrides were given, the error names ``--set``
+    and the keys it is about (``base``: the fields before the overrides)."""
+    try:
+        return VegaConfig(**fields)
+    except (ValueError, TypeError) as err:  # TypeError: a check that met a value of another type
+        if not overrides:
+            raise
+        raise ValueError(f"--set {', '.join(_culprits(fields, overrides, base, err))}: {err}") from None
+
+
+def _culprits(fields: dict, overrides: dict, base: dict, err: Exception) -> list[str]:
+    """The override keys an error is about: those it names, else those without which it goes away (a
+    format error of a template, say, names no field)."""
+    named = [key for key in overrides if key in str(err)]
+    if named:
+        return named
+    found = []
+    for key in overrides:
+        trial = {k: v for k, v in fields.items() if k != key}
+        if key in base:
+            trial[key] = base[key]
+        try:
+            VegaConfig(**trial)
+        except (ValueError, TypeError) as other:
+            if str(other) == str(err):
+                continue
+        found.append(key)
+    return found or list(overrides)
+
+
+_LLM_LAYER = re.compile(r"language_model\.model\.layers\.(\d+)\.")
+_VIT_LAYER = re.compile(r"vit_model\.vision_model\.encoder\.layers\.(\d+)\.")
+
+
+def _layer_count(shapes: dict, pattern: re.Pattern, what: str) -> int:
+    """The layers the weights hold (numbered 0 .. n-1 without gaps, else a ValueError)."""
+    found = {int(m.group(1)) for key in shapes if (m := pattern.match(key))}
+    if found != set(range(len(found))):
+        # The first few gaps only: a hostile header may number a layer 10**9.
+        gaps = list(islice((i for i in range(max(found)) if i not in found), 5))
+        raise ValueError(f"the weights number their {what} layers up to {max(found)} but lack layers "
+                         f"{gaps}{' ...' if len(gaps) == 5 else ''}: a truncated or damaged checkpoint")
+    return len(found)
+
+
+def check_layer_counts(fields: dict, shapes: dict[str, tuple[int, ...]], overrides: dict | None = None) -> None:
+    """Check the config's layer counts against the layers in the checkpoint headers.
+
+    Done before any model is built: a config alone can ask for 10**9 layers, and building that many modules
+    (even on the meta device) would run until memory ran out. The language model must have exactly
+    ``num_hidden_layers`` layers; SigLIP must have at least the ``vision_config.num_hidden_layers`` the model
+    runs (BAGEL drops the last one).
+    """
+    overrides = overrides or {}
+    have = _layer_count(shapes, _LLM_LAYER, "language-model")
+    want = fields["num_hidden_layers"]
+    if isinstance(want, bool) or want != have:
+        where = "--set num_hidden_layers" if "num_hidden_layers" in overrides else "llm_config.json num_hidden_layers"
+        raise ValueError(f"{where} is {want!r} but the weights have {have} language-model layers "
+                         "(language_model.model.layers.N.*)")
+    vision = fields["vision_config"]
+    runs = vision.get("num_hidden_layers") if isinstance(vision, dict) else getattr(vision, "num_hidden_layers", None)
+    if runs is None:
+        return
+    have = _layer_count(shapes, _VIT_LAYER, "SigLIP")
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs > have:
+        where = ("--set vision_config" if "vision_config" in overrides else
+                 "vit_config.json num_hidden_layers (BAGEL runs all layers but the last)")
+        raise ValueError(f"{where}: the model would run {runs!r} SigLIP layers but the weights have {have} "
+                         "(vit_model.vision_model.encoder.layers.*)")

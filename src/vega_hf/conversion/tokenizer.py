@@ -23,7 +23,10 @@ def load_release_tokenizer(src):
     src = Path(src)
     if not any((src / f).is_file() for f in ("tokenizer.json", "vocab.json")):
         raise ValueError(f"--src {src} has no tokenizer files (expected tokenizer.json or vocab.json + merges.txt)")
-    return AutoTokenizer.from_pretrained(str(src), local_files_only=True)
+    try:
+        return AutoTokenizer.from_pretrained(str(src), local_files_only=True)
+    except Exception as err:  # tokenizers / json errors name no file
+        raise ValueError(f"--src {src}: its tokenizer files cannot be loaded ({type(err).__name__}: {err})") from err
 
 
 def add_action_tokens(tokenizer, vocab_size: int) -> dict[str, int]:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import SafetensorsReader, ShardedWriter
+from .checkpoint import SafetensorsReader, ShardedWriter, check_finite
 
 FLUX_SCALING_FACTOR = 0.3611
 FLUX_SHIFT_FACTOR = 0.1159
@@ -97,12 +97,14 @@ def bfl_vae_config(shapes: dict[str, tuple[int, ...]], scaling_factor: float = F
                 mid_block_add_attention=True, force_upcast=True)
 
 
-def convert_flux_vae(src, out_dir, dtype: torch.dtype | None = None, **config_kwargs) -> dict:
+def convert_flux_vae(src, out_dir, dtype: torch.dtype | None = None, allow_non_finite: bool = False,
+                     **config_kwargs) -> dict:
     """Convert a BFL ``ae.safetensors`` into a diffusers ``AutoencoderKL`` folder at ``out_dir``.
 
     Every BFL tensor must map onto the diffusers model one-to-one with the expected shape (1x1 attention
     convs become Linear weights); anything else raises ``ValueError`` listing the keys. ``dtype``: output
-    dtype (default: keep). Returns the diffusers config. Tensors are streamed (the VAE is written as one file).
+    dtype (default: keep). NaN / infinite tensors are refused unless ``allow_non_finite``. Returns the
+    diffusers config. Tensors are streamed (the VAE is written as one file).
     """
     from diffusers import AutoencoderKL
 
@@ -134,7 +136,10 @@ def convert_flux_vae(src, out_dir, dtype: torch.dtype | None = None, **config_kw
         writer = ShardedWriter(out_dir, entries, max_shard_size="10GB", prefix="diffusion_pytorch_model")
         out_dir.mkdir(parents=True, exist_ok=True)
         for target, shape, out_dtype in entries:
-            writer.add(target, reader.get(mapping[target]).reshape(shape).to(out_dtype))
+            tensor = reader.get(mapping[target])
+            check_finite(tensor, mapping[target], reader.file_of(mapping[target]).name, allow_non_finite)
+            writer.add(target, tensor.reshape(shape).to(out_dtype))
+            del tensor
         writer.close()
     model.save_config(out_dir)
     return config
