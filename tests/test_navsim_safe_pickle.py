@@ -37,7 +37,7 @@ def _openscene_like():
         "anns": {"gt_boxes": np.zeros((2, 7)), "gt_names": np.array(["vehicle", "pedestrian"]),
                  "instance_tokens": ["a", "b"]},
         "misc": ({1, 2}, frozenset({3}), b"bytes", bytearray(b"x"), complex(1, 2), np.int64(7), None, True,
-                 collections.OrderedDict(a=1), np.array([1, "x"], dtype=object), np.float32(2.5)),
+                 collections.OrderedDict(a=1), np.array([1, 2]), np.float32(2.5)),  # no object arrays (refused)
     }]
 
 

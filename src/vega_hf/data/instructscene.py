@@ -21,9 +21,11 @@ scene gets the same instruction whatever the order, sharding or streaming.
 Images: CAM_F0 of frames 0..3 (history) and 4..11 (future; index 7 of ``future_images`` is the +4 s target),
 resized with antialiased bicubic to ``image_size`` (default 256 x 144, the model's VAE input, so a split stays
 small; 1920 x 1080 sources) and stored as JPEG (``jpeg_quality``); a source already at that size is stored
-byte for byte. The intrinsic matrix is scaled to the stored size: ``K' = diag(w'/w, h'/h, 1) K``. The camera
-pose is sensor->ego, composed from OpenScene's sensor->lidar and lidar->ego (see
-:func:`vega_hf.data.navsim.camera_calibration`). ``intent`` and ``geometry`` are "" for NAVSIM scenes.
+byte for byte. Sources must be JPEG or PNG of at most 8192 x 8192 pixels and are decoded in full before anything
+is stored: a corrupt, truncated or oversized one raises ValueError naming the file and the scene token. The
+intrinsic matrix is scaled to the stored size: ``K' = diag(w'/w, h'/h, 1) K``. The camera pose is sensor->ego,
+composed from OpenScene's sensor->lidar and lidar->ego (see :func:`vega_hf.data.navsim.camera_calibration`).
+``intent`` and ``geometry`` are "" for NAVSIM scenes.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from pathlib import Path
 
 import datasets
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from vega_hf.data import instructions
 from vega_hf.data.annotations import AnnotationRecord, read_annotations, token_seed
@@ -48,6 +50,8 @@ RELEASE_MIXTURE = {"rule_based": 0.8, "default": 0.2}
 SOURCES = ("rule_based", "vlm", "default")  # the sources a mixture can draw from
 RECORDED_ORDER = ("vlm", "sim", "rule_based", "default")  # instruction_source="annotation" takes the first held
 DEFAULT_IMAGE_SIZE = (256, 144)
+IMAGE_FORMATS = ("JPEG", "PNG")  # what a CAM_F0 source may be (OpenScene: JPEG)
+MAX_SOURCE_PIXELS = 8192 * 8192  # a camera frame larger than this is refused unread (OpenScene: 1920 x 1080)
 HF_SPLIT = {"navtrain": "train", "trainval": "train", "navtest": "test", "test": "test", "navmini": "mini",
             "mini": "mini"}
 
@@ -90,19 +94,42 @@ class InstructSceneConfig(datasets.BuilderConfig):
 # -- scene -> example -------------------------------------------------------------------------------------------
 
 
+def _open_image(path, data: bytes) -> Image.Image:
+    """The image in ``data`` (JPEG or PNG), header read, with its pixel count checked before anything is decoded."""
+    try:
+        img = Image.open(io.BytesIO(data), formats=IMAGE_FORMATS)  # no other plugin (EPS would run Ghostscript)
+    except UnidentifiedImageError:
+        raise ValueError(f"image {str(path)!r} is not a {' or '.join(IMAGE_FORMATS)} file") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        raise ValueError(f"image {str(path)!r} cannot be read as {' or '.join(IMAGE_FORMATS)}: {exc}") from None
+    w, h = img.size
+    if w * h > MAX_SOURCE_PIXELS:
+        raise ValueError(f"image {str(path)!r} claims {w} x {h} pixels, more than the {MAX_SOURCE_PIXELS} a camera "
+                         "frame may have (a decompression bomb, or a corrupt header)")
+    return img
+
+
 def _encode_image(path, size: tuple[int, int], quality: int) -> tuple[dict, tuple[int, int]]:
-    """({"bytes", "path"} for datasets.Image, source (width, height)); same-size JPEGs pass through as bytes."""
+    """({"bytes", "path"} for datasets.Image, source (width, height)); same-size JPEGs pass through as bytes.
+
+    Every source is decoded in full first, so a truncated or corrupt file raises ValueError naming it here
+    instead of being stored and failing when the dataset is read.
+    """
     data = Path(path).read_bytes()
-    img = Image.open(io.BytesIO(data))
+    img = _open_image(path, data)
     src = img.size
-    if src == size and img.format == "JPEG":
-        return {"bytes": data, "path": None}, src
-    if img.format == "JPEG":
-        # Let libjpeg decode at 1/2, 1/4 or 1/8 scale while staying >= 2x the target: several times faster for
-        # 1920 x 1080 -> 256 x 144, and the bicubic step below still sees more pixels than it outputs.
-        img.draft("RGB", (2 * size[0], 2 * size[1]))
-    buf = io.BytesIO()
-    img.convert("RGB").resize(size, Image.BICUBIC).save(buf, format="JPEG", quality=quality)
+    try:
+        if src == size and img.format == "JPEG":
+            img.load()
+            return {"bytes": data, "path": None}, src
+        if img.format == "JPEG":
+            # Let libjpeg decode at 1/2, 1/4 or 1/8 scale while staying >= 2x the target: several times faster for
+            # 1920 x 1080 -> 256 x 144, and the bicubic step below still sees more pixels than it outputs.
+            img.draft("RGB", (2 * size[0], 2 * size[1]))
+        buf = io.BytesIO()
+        img.convert("RGB").resize(size, Image.BICUBIC).save(buf, format="JPEG", quality=quality)
+    except (OSError, SyntaxError, ValueError) as exc:  # truncated or corrupt image data
+        raise ValueError(f"image {str(path)!r} cannot be decoded ({img.format} {src[0]} x {src[1]}): {exc}") from None
     return {"bytes": buf.getvalue(), "path": None}, src
 
 
@@ -165,7 +192,12 @@ def scene_to_example(scene: NavsimScene, instruction: str, source: str, *, image
     """
     size = (int(image_size[0]), int(image_size[1]))
     encode = encode or (lambda p: _encode_image(p, size, jpeg_quality))
-    encoded = [encode(scene.image_paths[i]) for i in range(NUM_HISTORY + NUM_FUTURE_IMAGES)]
+    encoded = []
+    for i in range(NUM_HISTORY + NUM_FUTURE_IMAGES):
+        try:
+            encoded.append(encode(scene.image_paths[i]))
+        except ValueError as exc:
+            raise ValueError(f"scene {scene.token} (log {scene.log_name}) frame {i} CAM_F0: {exc}") from None
     images = [img for img, _ in encoded]
     current_src = encoded[scene.current_index][1]  # the calibration is the current frame's
     cal = scene.camera_calibration()

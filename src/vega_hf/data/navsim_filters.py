@@ -51,9 +51,11 @@ def _yaml_scalar(value, kind, name):
     # 12e4567890abcdef stays a string; typed fields are converted here.
     if value is None or (isinstance(value, str) and value.strip().lower() in ("null", "~", "none", "")):
         return None
+    if not isinstance(value, str):  # a list or mapping (str() of an alias-expanded one can be huge)
+        raise ValueError(f"scene filter field {name!r} must be a {kind.__name__}, got a {type(value).__name__}")
     try:
         if kind is bool:
-            v = str(value).strip().lower()
+            v = value.strip().lower()
             if v not in ("true", "false"):
                 raise ValueError(v)
             return v == "true"
@@ -67,26 +69,45 @@ def _str_list(value, name):
         return None
     if not isinstance(value, list):
         raise ValueError(f"scene filter field {name!r} must be a list, got {type(value).__name__}")
-    return [str(v).strip().strip("'\"") for v in value]
+    # BaseLoader gives str, list or dict; only strings are tokens / log names (a nested list, e.g. from an alias,
+    # would otherwise become the token "['a', 'b']").
+    bad = next((i for i, v in enumerate(value) if not isinstance(v, str)), None)
+    if bad is not None:
+        raise ValueError(f"scene filter field {name!r} item {bad} must be a string, got {type(value[bad]).__name__}")
+    return [v.strip().strip("'\"") for v in value]
 
 
 def load_scene_filter(path: str | os.PathLike) -> SceneFilter:
     """Read a NAVSIM scene-filter YAML (``navtrain.yaml`` ...) or a plain token file (one token a line).
 
     Returns a :class:`SceneFilter`. A plain token file gives the navtrain / navtest slicing (4 + 10 frames,
-    stride 1, route required) with its tokens.
+    stride 1, route required) with its tokens. Any problem (not UTF-8, malformed YAML, a field of the wrong type)
+    raises ValueError naming the file.
     """
-    import yaml
-
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"scene_filter {str(path)!r} is not a file (expected a NAVSIM scene-filter YAML or a token list)")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"scene_filter {str(path)!r} is not UTF-8 text: {exc}") from None
     if path.suffix.lower() not in (".yaml", ".yml"):
         return SceneFilter(tokens=_read_plain_tokens(text, path))
-    data = yaml.load(text, Loader=yaml.BaseLoader)
+    try:
+        return _filter_from_yaml(text)
+    except ValueError as exc:
+        raise ValueError(f"scene_filter {str(path)!r}: {exc}") from None
+
+
+def _filter_from_yaml(text: str) -> SceneFilter:
+    import yaml
+
+    try:
+        data = yaml.load(text, Loader=yaml.BaseLoader)
+    except yaml.YAMLError as exc:  # scanner / parser / reader errors: say where, on one line
+        raise ValueError(f"malformed YAML: {' '.join(str(exc).split())}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"scene_filter {str(path)!r}: expected a YAML mapping with a 'tokens' list, got {type(data).__name__}")
+        raise ValueError(f"expected a YAML mapping with a 'tokens' list, got {type(data).__name__}")
     defaults = SceneFilter()
     kw = {}
     for name, kind in (("num_history_frames", int), ("num_future_frames", int), ("frame_interval", int),
