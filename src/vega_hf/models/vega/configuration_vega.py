@@ -12,6 +12,9 @@ Presets: :meth:`VegaConfig.vega_7b` (the paper model, BAGEL-7B-MoT + 256-wide ac
 
 from __future__ import annotations
 
+import math
+import string
+
 from transformers import AutoConfig, PreTrainedConfig, SiglipVisionConfig
 
 # Expert names; the index in this tuple is the expert id stored per token in a packed sequence.
@@ -50,14 +53,77 @@ ACTION_MEAN = (2.2210, 0.0126, 0.0106)
 ACTION_STD = (1.4761, 0.0655, 0.0563)
 
 
+# Upper bounds of the sizes, far above the 7B preset (its value in the comment): a config.json with
+# num_hidden_layers=10**9 fails here, naming the field, instead of hanging while the model is built.
+SIZE_LIMITS = {
+    "num_hidden_layers": 1024,  # 28
+    "num_attention_heads": 1024,  # 28
+    "num_key_value_heads": 1024,  # 4
+    "head_dim": 4096,  # 128
+    "vocab_size": 1 << 22,  # 152064
+    "max_position_embeddings": 1 << 22,  # 32768
+    "latent_channels": 1024,  # 16
+    "latent_patch_size": 64,  # 2
+    "max_latent_size": 4096,  # 64
+    "vae_downsample": 1024,  # 8
+    "timestep_frequencies": 1 << 16,  # 256
+    "action_dim": 64,  # 3
+    "action_horizon": 4096,  # 8
+    "max_action_positions": 4096,  # 32
+    "num_history_frames": 256,  # 4
+    "interleave_length": 256,  # 4
+    "max_instruction_tokens": 1 << 16,  # 256
+    **{f"{e}_config.hidden_size": 1 << 16 for e in ("und", "gen", "act")},  # 3584 / 3584 / 256
+    **{f"{e}_config.intermediate_size": 1 << 18 for e in ("und", "gen", "act")},  # 18944 / 18944 / 1024
+    "vision_config.hidden_size": 1 << 16,  # 1152
+    "vision_config.intermediate_size": 1 << 18,  # 4304
+    "vision_config.num_hidden_layers": 1024,  # 26
+    "vision_config.num_attention_heads": 1024,  # 16
+    "vision_config.image_size": 1 << 14,  # 980
+    "vision_config.patch_size": 1024,  # 14
+}
+
+
 def _check_choice(name: str, value, allowed) -> None:
     if value not in allowed:
         raise ValueError(f"VegaConfig.{name} must be one of {list(allowed)}, got {value!r}")
 
 
 def _check_positive(name: str, value) -> None:
+    """A positive integer, at most ``SIZE_LIMITS[name]`` when the field has a limit."""
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ValueError(f"VegaConfig.{name} must be a positive integer, got {value!r}")
+    limit = SIZE_LIMITS.get(name)
+    if limit is not None and value > limit:
+        raise ValueError(f"VegaConfig.{name} must be <= {limit} (a limit far above the 7B model's sizes), got {value}")
+
+
+def _check_finite(name: str, value, positive: bool = False) -> None:
+    """A finite real number (> 0 with ``positive``); ``name`` may index into a list field."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (positive and not value > 0):
+        raise ValueError(f"VegaConfig.{name} must be a finite number{' > 0' if positive else ''}, got {value!r}")
+
+
+def _check_template(name: str, template, field: str, required: bool) -> None:
+    """A ``str.format`` template whose only placeholder is ``{field}`` (required when ``required``): refused
+    at construction rather than silently dropping the field or failing at call time. Literal braces: ``{{ }}``."""
+    if not isinstance(template, str):
+        raise ValueError(f"VegaConfig.{name} must be a string, got {type(template).__name__}")
+    try:
+        template.encode("utf-8")
+        parts = list(string.Formatter().parse(template))
+    except (UnicodeEncodeError, ValueError) as err:
+        raise ValueError(f"VegaConfig.{name} is not a valid template ({err}); write literal braces as '{{{{' and "
+                         f"'}}}}'") from None
+    fields = [(f, conv, spec) for _, f, spec, conv in parts if f is not None]
+    bad = [f"{{{f}{'!' + conv if conv else ''}{':' + spec if spec else ''}}}" for f, conv, spec in fields
+           if (f, conv, spec) != (field, None, "")]
+    if bad or (required and not fields):
+        need = f"must contain {{{field}}} and no other placeholder" if required else \
+            f"may contain no placeholder but {{{field}}}"
+        raise ValueError(f"VegaConfig.{name} {need} (literal braces as '{{{{' and '}}}}'), got {template!r}"
+                         + (f" with {bad}" if bad else ""))
 
 
 def _check_prob(name: str, value) -> None:
@@ -92,14 +158,19 @@ class VegaConfig(PreTrainedConfig):
         ``(|dx| + k) / 2`` above, so that speeds near standstill get more of the action range; the mean / std
         of dx are then in that space),
         ``max_action_positions`` (32), ``num_history_frames`` (4);
-      * prompt: ``prompt_template``, ``default_instruction``, ``future_frame_template``,
-        ``max_instruction_tokens`` and the special token ids;
+      * prompt: ``prompt_template`` (``str.format`` text whose only placeholder is ``{instruction}``, at least
+        once; literal braces as ``{{ }}``), ``default_instruction``, ``future_frame_template`` (only ``{step}``,
+        required with ``world_model="random_frame"``), ``max_instruction_tokens`` and the special token ids;
       * ablation switches: ``planner_expert`` (which expert's tokens carry the action blocks; the act expert
         exists only when it is the planner), ``world_model`` (future-image target: none / +4 s / +0.5 s / a
         random step named in the prompt), ``history_actions`` and ``interleave_length`` (image-action pairs per
         training sequence: that many history frames with a 1-step clean action block after each but the last,
         the last frame's action being the plan);
       * training: condition-dropout probabilities, loss weights, ``loss_type``, ``image_timestep_shift``.
+
+    Construction validates every field (``ValueError`` naming it): sizes are positive integers at most
+    :data:`SIZE_LIMITS` (e.g. 1024 layers / heads, widths 65536, MLP 262144, vocab 4194304: far above the 7B),
+    ``action_mean`` / ``action_std`` are finite (std > 0), and both templates parse.
     """
 
     model_type = "vega"
@@ -205,10 +276,20 @@ class VegaConfig(PreTrainedConfig):
                              f"{self.history_actions!r})")
         _check_choice("loss_type", self.loss_type, LOSS_TYPES)
         for name in ("num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim", "vocab_size",
-                     "latent_channels", "latent_patch_size", "max_latent_size", "vae_downsample", "action_dim",
-                     "action_horizon", "max_action_positions", "num_history_frames", "max_instruction_tokens",
-                     "timestep_frequencies"):
+                     "max_position_embeddings", "latent_channels", "latent_patch_size", "max_latent_size",
+                     "vae_downsample", "action_dim", "action_horizon", "max_action_positions", "num_history_frames",
+                     "max_instruction_tokens", "timestep_frequencies"):
             _check_positive(name, getattr(self, name))
+        for expert in EXPERT_NAMES:
+            sub = self.expert_config(expert)
+            _check_positive(f"{expert}_config.hidden_size", sub.hidden_size)
+            _check_positive(f"{expert}_config.intermediate_size", sub.intermediate_size)
+        for name in ("hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads", "image_size",
+                     "patch_size"):
+            _check_positive(f"vision_config.{name}", getattr(self.vision_config, name))
+        _check_template("prompt_template", self.prompt_template, "instruction", required=True)
+        _check_template("future_frame_template", self.future_frame_template, "step",
+                        required=self.world_model == "random_frame")
         if self.num_attention_heads % self.num_key_value_heads:
             raise ValueError(f"VegaConfig.num_attention_heads ({self.num_attention_heads}) must be a multiple of "
                              f"num_key_value_heads ({self.num_key_value_heads})")
@@ -217,25 +298,22 @@ class VegaConfig(PreTrainedConfig):
         if not isinstance(self.interleave_length, int) or self.interleave_length < 2:
             raise ValueError("VegaConfig.interleave_length (image-action pairs per training sequence) must be an "
                              f"integer >= 2, got {self.interleave_length!r}")
+        _check_positive("interleave_length", self.interleave_length)
         if self.action_horizon > self.max_action_positions:
             raise ValueError(f"VegaConfig.action_horizon ({self.action_horizon}) must be <= max_action_positions "
                              f"({self.max_action_positions})")
         knee = self.action_dx_knee
-        if knee is not None and (isinstance(knee, bool) or not isinstance(knee, (int, float)) or not knee > 0):
-            raise ValueError(f"VegaConfig.action_dx_knee must be None or a length > 0 in m, got {knee!r}")
+        if knee is not None:  # a length in m
+            _check_finite("action_dx_knee", knee, positive=True)
+        # A NaN / inf / zero statistic turns every plan into NaN without an error: refused here.
         for name in ("action_mean", "action_std"):
             if len(getattr(self, name)) != self.action_dim:
                 raise ValueError(f"VegaConfig.{name} must have action_dim={self.action_dim} entries")
-        if any(s <= 0 for s in self.action_std):
-            raise ValueError(f"VegaConfig.action_std must be positive, got {self.action_std}")
+            for i, value in enumerate(getattr(self, name)):
+                _check_finite(f"{name}[{i}]", value, positive=name == "action_std")
         for name in ("text_dropout_prob", "vision_dropout_prob", "action_dropout_prob"):
             _check_prob(name, getattr(self, name))
-        if self.image_timestep_shift <= 0:
-            raise ValueError(f"VegaConfig.image_timestep_shift must be > 0, got {self.image_timestep_shift}")
-        for expert in EXPERT_NAMES:
-            sub = self.expert_config(expert)
-            _check_positive(f"{expert}_config.hidden_size", sub.hidden_size)
-            _check_positive(f"{expert}_config.intermediate_size", sub.intermediate_size)
+        _check_finite("image_timestep_shift", self.image_timestep_shift, positive=True)
         # Action markers are text tokens living on the planner expert: their embedding is the first
         # `planner width` columns of the text-embedding row (the release's narrow-buffer convention).
         if self.planner_hidden_size > self.und_config.hidden_size:

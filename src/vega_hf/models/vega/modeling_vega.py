@@ -119,8 +119,16 @@ class VegaPreTrainedModel(PreTrainedModel):
             init.copy_(module.position_ids, torch.arange(module.position_ids.shape[-1]).expand((1, -1)))
 
     @classmethod
-    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
-        """transformers' loading; a VegaPipeline folder (weights in ``model/``) gets an error that says so."""
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, allow_missing_weights: bool = False, **kwargs):
+        """transformers' loading, but a checkpoint that lacks model tensors is an error, not random weights.
+
+        transformers initialises a tensor the checkpoint lacks randomly and only logs it; here that raises a
+        ``ValueError`` naming the missing tensors, unless the caller asks for it: ``allow_missing_weights=True``
+        (e.g. fine-tuning with a newly added expert), or ``output_loading_info=True``, which returns
+        ``(model, info)`` with ``info["missing_keys"]`` for the caller to check (the transformers way).
+        Conversion from BAGEL is unaffected: it writes its fresh act expert into the checkpoint.
+        A VegaPipeline folder (weights in ``model/``) gets an error that says so.
+        """
         path = os.fspath(pretrained_model_name_or_path) if isinstance(pretrained_model_name_or_path, os.PathLike) \
             else pretrained_model_name_or_path
         if (isinstance(path, str) and kwargs.get("subfolder") in (None, "") and os.path.isdir(path)
@@ -129,7 +137,16 @@ class VegaPreTrainedModel(PreTrainedModel):
             raise ValueError(f"pretrained_model_name_or_path: {path!r} is a VegaPipeline folder; its model is in "
                              f"'model/': pass subfolder='model' ({cls.__name__}.from_pretrained(path, "
                              "subfolder='model')), or load the whole pipeline with VegaPipeline.from_pretrained(path)")
-        return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
+        want_info = kwargs.pop("output_loading_info", False)
+        model, info = super().from_pretrained(pretrained_model_name_or_path, *args, output_loading_info=True, **kwargs)
+        missing = sorted(info.get("missing_keys") or ())
+        if missing and not (allow_missing_weights or want_info):
+            shown = ", ".join(missing[:20]) + (f", ... ({len(missing)} in all)" if len(missing) > 20 else "")
+            raise ValueError(f"pretrained_model_name_or_path: the checkpoint at {path!r} is missing {len(missing)} "
+                             f"tensor(s) of {cls.__name__}: {shown}. They would be randomly initialised; pass "
+                             "allow_missing_weights=True to accept that, or output_loading_info=True to get them "
+                             "listed with the model")
+        return (model, info) if want_info else model
 
 
 class VegaModel(VegaPreTrainedModel):

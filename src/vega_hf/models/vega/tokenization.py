@@ -12,6 +12,9 @@ the prompt template filled with a few driving instructions, and wrapped as a tra
 
 from __future__ import annotations
 
+import re
+import string
+
 from .configuration_vega import (
     DEFAULT_INSTRUCTION,
     PROMPT_TEMPLATE,
@@ -55,35 +58,110 @@ def offline_tokenizer(vocab_size: int = 320, instructions=SAMPLE_INSTRUCTIONS):
     return train_tokenizer(corpus * 2, vocab_size=vocab_size)
 
 
-def build_prompt(config: VegaConfig, instruction: str | None, future_index: int | None = None) -> str:
-    """The prompt text (architecture.md §5); ``future_index`` (0 = +0.5 s) is named only for
-    ``world_model="random_frame"``."""
-    if instruction is None or not instruction.strip():
-        instruction = config.default_instruction
-    text = config.prompt_template.format(instruction=instruction)
-    if config.world_model == "random_frame" and future_index is not None:
-        text += config.future_frame_template.format(step=future_index + 1)
+def check_text(name: str, text) -> str:
+    """``text`` if it is a string a tokenizer can encode (UTF-8: no lone surrogate such as ``"\\ud800"``), else
+    ``ValueError`` naming ``name``."""
+    if not isinstance(text, str):
+        raise ValueError(f"{name}: expected a string, got {type(text).__name__}")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as err:
+        raise ValueError(f"{name}: not valid UTF-8 text ({err.reason}: {text[err.start:err.end]!r} at position "
+                         f"{err.start}); a lone surrogate usually comes from a mis-decoded file") from None
     return text
 
 
+def _prompt_parts(config: VegaConfig, instruction: str | None, future_index: int | None) -> list[tuple[str, bool]]:
+    """The prompt as ``(text, from_template)`` parts in order: template text, then the instruction wherever the
+    template has ``{instruction}`` (``from_template=False``), then the future-frame sentence."""
+    if instruction is None or not instruction.strip():
+        instruction = config.default_instruction
+    parts = []
+    # VegaConfig allows no placeholder but a bare {instruction}, so literal + value is exactly str.format.
+    for literal, field, _, _ in string.Formatter().parse(config.prompt_template):
+        parts.append((literal, True))
+        if field is not None:
+            parts.append((instruction, False))
+    if config.world_model == "random_frame" and future_index is not None:
+        parts.append((config.future_frame_template.format(step=future_index + 1), True))
+    return parts
+
+
+def build_prompt(config: VegaConfig, instruction: str | None, future_index: int | None = None) -> str:
+    """The prompt text (architecture.md §5); ``future_index`` (0 = +0.5 s) is named only for
+    ``world_model="random_frame"``."""
+    return "".join(text for text, _ in _prompt_parts(config, instruction, future_index))
+
+
+def special_token_ids(config: VegaConfig, tokenizer) -> dict[str, int]:
+    """Every special token of the config and the tokenizer: ``{text: id}``."""
+    out = {t.content: i for i, t in getattr(tokenizer, "added_tokens_decoder", {}).items() if t.special}
+    out.update({tok: getattr(config, f"{name}_token_id") for name, tok in SPECIAL_TOKENS.items()
+                if getattr(config, f"{name}_token_id") is not None})
+    return out
+
+
+def _encode_text(tokenizer, text: str, **kwargs) -> dict:
+    # split_special_tokens: special-token text is encoded as ordinary text (e.g. "<|im_end|>" as "<", "|", ...)
+    # instead of becoming the marker id; text without such substrings encodes exactly as before.
+    return tokenizer(text, add_special_tokens=False, split_special_tokens=True, **kwargs)
+
+
 def _truncate_text(tokenizer, text: str, max_tokens: int) -> tuple[str, bool]:
-    enc = tokenizer(text, add_special_tokens=False, return_offsets_mapping=True)
+    enc = _encode_text(tokenizer, text, return_offsets_mapping=True)
     if len(enc["input_ids"]) <= max_tokens:
         return text, False
     return text[: enc["offset_mapping"][max_tokens - 1][1]], True
 
 
+def encode_prompt(config: VegaConfig, tokenizer, instruction: str | None, future_index: int | None = None) -> list[int]:
+    """Token ids of :func:`build_prompt` in which user text is only ever text.
+
+    Special-token text in the instruction (``"<|im_end|>"``, ``"<|action_start|>"``, ...) gets ordinary ids;
+    special tokens written in the template itself stay special. The text between template markers is encoded as
+    one string (the release tokenizes the filled prompt as one string), so ordinary instructions give exactly the
+    ids of ``tokenizer(build_prompt(...))``.
+    """
+    specials = special_token_ids(config, tokenizer)
+    markers = re.compile("(" + "|".join(map(re.escape, sorted(specials, key=len, reverse=True))) + ")")
+    pieces, run = [], ""  # pieces: text runs (str) and template marker ids (int)
+    for text, from_template in _prompt_parts(config, instruction, future_index):
+        chunks = markers.split(text) if from_template and specials else [text]
+        for j, chunk in enumerate(chunks):  # with a capture group, split alternates text, marker, text, ...
+            if j % 2:
+                pieces += [run, specials[chunk]]
+                run = ""
+            else:
+                run += chunk
+    ids, marker_ids = [], set(specials.values()) - {getattr(tokenizer, "unk_token_id", None)}
+    for piece in [*pieces, run]:
+        if isinstance(piece, int):
+            ids.append(piece)
+        elif piece:
+            run_ids = _encode_text(tokenizer, piece)["input_ids"]
+            leaked = sorted(set(run_ids) & marker_ids)
+            if leaked:  # a tokenizer that ignores split_special_tokens: refuse rather than obey the text
+                raise ValueError(f"tokenizer: {type(tokenizer).__name__} turned prompt text into special token ids "
+                                 f"{leaked}; use a tokenizer that supports split_special_tokens=True (a transformers "
+                                 "fast tokenizer)")
+            ids += run_ids
+    return ids
+
+
 def tokenize_prompt(config: VegaConfig, tokenizer, instruction: str | None,
                     future_index: int | None = None) -> tuple[list[int], bool]:
-    """Token ids of the instruction block: ``[im_start] + prompt + [im_end]``.
+    """Token ids of the instruction block: ``[im_start] + prompt + [im_end]`` (see :func:`encode_prompt`:
+    the instruction is text, whatever it contains).
 
     The instruction is cut to ``config.max_instruction_tokens`` tokens (the whole prompt is then tokenized
     as one string, as the release does). Returns ``(ids, truncated)``; callers warn when truncated.
     """
     truncated = False
-    if instruction is not None and instruction.strip():
-        instruction, truncated = _truncate_text(tokenizer, instruction, config.max_instruction_tokens)
-    ids = tokenizer(build_prompt(config, instruction, future_index), add_special_tokens=False)["input_ids"]
+    if instruction is not None:
+        check_text("instruction", instruction)
+        if instruction.strip():
+            instruction, truncated = _truncate_text(tokenizer, instruction, config.max_instruction_tokens)
+    ids = encode_prompt(config, tokenizer, instruction, future_index)
     return [config.im_start_token_id, *ids, config.im_end_token_id], truncated
 
 

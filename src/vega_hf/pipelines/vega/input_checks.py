@@ -3,11 +3,18 @@ that names the argument and says what was expected, before any model work starts
 
 Legend: B scenes, K history frames (``config.num_history_frames``, oldest first), N trajectories per scene,
 T = ``action_horizon`` steps, A = ``action_dim``.
+
+Bounds (what a call refuses besides wrong types and shapes): grid points in [2, :data:`MAX_INFERENCE_STEPS`],
+shifts in [:data:`MIN_SHIFT`, :data:`MAX_SHIFT`], guidance scales in [1, :data:`MAX_GUIDANCE_SCALE`], past
+actions within :data:`PAST_ACTION_LIMITS` per 0.5 s step, instructions that are not valid UTF-8, tensors on the
+meta device. Numpy integer / float scalars count as Python ints / floats. The ``check_*_output`` functions at
+the end guard the results: a non-finite velocity, callback tensor or plan raises instead of being returned.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,11 +23,22 @@ import torch
 from ...models.vega.configuration_vega import VegaConfig
 from ...models.vega.action_space import normalise
 from ...models.vega.image_processing import fit_size
+from ...models.vega.tokenization import check_text
 
 # "Wildly wrong" frame sizes: the model sees 16:9 CAM_F0 frames resized to a few hundred pixels.
 MIN_SIDE, MAX_SIDE = 16, 8192
 MIN_ASPECT, MAX_ASPECT = 0.5, 4.0  # width / height
 OUTPUT_TYPES = ("np", "pt", "pil", "latent")
+# Denoising settings (paper: 20 points, shift 3, scales 4 / 2; future image: 50 points, shift 3, scales 4 / 2 / 2).
+# 1000 points is 50x the paper's (10**7 ran for hours); within these bounds the shifted float32 grid keeps its
+# points distinct, outside the shift range it collapses onto t = 0 or t = 1 (shift 1e-9 gave NaN plans, 1e9 an
+# IndexError in the scheduler); larger scales only extrapolate past the model (1e300 overflowed to inf).
+MAX_INFERENCE_STEPS = 1000
+MIN_SHIFT, MAX_SHIFT = 0.01, 100.0
+MAX_GUIDANCE_SCALE = 20.0
+# Per 0.5 s step, what a car can drive: |dx|, |dy| <= 50 m (360 km/h), |dtheta| <= pi rad (dx, dy, dtheta).
+PAST_ACTION_LIMITS = (50.0, 50.0, math.pi)
+_PAST_ACTION_UNITS = (("dx", "m"), ("dy", "m"), ("dtheta", "rad"))
 
 
 @dataclass
@@ -50,6 +68,13 @@ class VegaRequest:
         return config.latent_channels, vh // config.vae_downsample, vw // config.vae_downsample
 
 
+def check_not_meta(name: str, tensor: torch.Tensor) -> None:
+    """A tensor on the meta device has a shape but no values: refused before anything reads them."""
+    if tensor.device.type == "meta":
+        raise ValueError(f"{name}: a tensor on the meta device holds no values; pass a tensor with data (on the CPU "
+                         "or the model's device)")
+
+
 def _is_frame(x) -> bool:
     try:
         from PIL import Image
@@ -64,6 +89,7 @@ def split_scenes(images) -> list:
     """``images`` -> B lists of frames: one scene (a list of frames, a (K, H, W, 3) array or a (K, 3, H, W)
     tensor) or a batch (a list of such, a (B, K, ...) array / tensor)."""
     if isinstance(images, (np.ndarray, torch.Tensor)):
+        check_not_meta("images", images)
         if images.ndim == 4:
             return [list(images)]
         if images.ndim == 5:
@@ -99,6 +125,7 @@ def frame_size(frame, where: str) -> tuple[int, int]:
             raise ValueError(f"{where}: expected a (H, W, 3) uint8 RGB array, got {frame.shape} {frame.dtype}")
         return frame.shape[1], frame.shape[0]
     if isinstance(frame, torch.Tensor):
+        check_not_meta(where, frame)
         if frame.ndim != 3 or frame.shape[0] != 3:
             raise ValueError(f"{where}: expected a (3, H, W) RGB tensor, got shape {tuple(frame.shape)}")
         if frame.dtype != torch.uint8:
@@ -137,8 +164,7 @@ def check_instructions(instruction, batch_size: int) -> list:
     if len(instruction) != batch_size:
         raise ValueError(f"instruction: got {len(instruction)} instructions for {batch_size} scenes")
     for b, text in enumerate(instruction):
-        if not isinstance(text, str):
-            raise ValueError(f"instruction[{b}]: expected a string, got {type(text).__name__}")
+        check_text(f"instruction[{b}]", text)
         if not text.strip():
             raise ValueError(f"instruction[{b}]: expected a non-empty instruction (pass None for the default)")
     return list(instruction)
@@ -156,6 +182,8 @@ def check_past_actions(past_actions, config: VegaConfig, batch_size: int) -> tor
     if past_actions is None:
         raise ValueError(f"past_actions: required with config.history_actions='interleave': {shape} raw deltas "
                          "per scene")
+    if isinstance(past_actions, torch.Tensor):
+        check_not_meta("past_actions", past_actions)
     try:
         raw = past_actions.detach().cpu().double().numpy() if isinstance(past_actions, torch.Tensor) else past_actions
         x = torch.as_tensor(np.asarray(raw, dtype=np.float64))
@@ -167,25 +195,61 @@ def check_past_actions(past_actions, config: VegaConfig, batch_size: int) -> tor
         raise ValueError(f"past_actions: expected shape {(batch_size, *shape)}, got {tuple(x.shape)}")
     if not torch.isfinite(x).all():
         raise ValueError("past_actions: expected finite values")
+    check_past_bounds(x)
     return x
 
 
-def check_scale(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 1:
-        raise ValueError(f"{name}: expected a finite guidance scale >= 1, got {value!r}")
+def check_past_bounds(x: torch.Tensor) -> None:
+    """(B, K-1, A) raw past deltas within :data:`PAST_ACTION_LIMITS` (what a car drives in 0.5 s)."""
+    limits = torch.tensor(PAST_ACTION_LIMITS[: x.shape[-1]], dtype=x.dtype)
+    over = (x[..., : len(limits)].abs() > limits).nonzero()
+    if len(over):
+        b, k, a = over[0].tolist()
+        name, unit = _PAST_ACTION_UNITS[a]
+        raise ValueError(f"past_actions: scene {b}, step {k}: {name} = {x[b, k, a].item():.6g} {unit} is more than a "
+                         "car moves in one 0.5 s step (expected |dx| <= 50 m, |dy| <= 50 m, |dtheta| <= pi rad, "
+                         "each in the frame of the previous pose)")
+
+
+def _real(value) -> float | None:
+    """``value`` as a float when it is a real number (Python or numpy scalar, not a bool), else None."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        return None
     return float(value)
+
+
+def _integer(value) -> int | None:
+    """``value`` as an int when it is an integer (Python or numpy scalar, not a bool), else None."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        return None
+    return int(value)
+
+
+def check_scale(name: str, value) -> float:
+    """A guidance scale in [1, :data:`MAX_GUIDANCE_SCALE`] (1 = the stage is off)."""
+    x = _real(value)
+    if x is None or not 1 <= x <= MAX_GUIDANCE_SCALE:  # NaN fails both comparisons
+        raise ValueError(f"{name}: expected a finite guidance scale >= 1 and <= {MAX_GUIDANCE_SCALE:g} (1 switches "
+                         f"the stage off), got {value!r}")
+    return x
 
 
 def check_steps(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-        raise ValueError(f"{name}: expected an integer >= 2 (grid points, t = 1 ... 0), got {value!r}")
-    return value
+    """A number of grid points in [2, :data:`MAX_INFERENCE_STEPS`] (N - 1 model evaluations)."""
+    n = _integer(value)
+    if n is None or not 2 <= n <= MAX_INFERENCE_STEPS:
+        raise ValueError(f"{name}: expected an integer >= 2 and <= {MAX_INFERENCE_STEPS} (grid points, t = 1 ... 0), "
+                         f"got {value!r}")
+    return n
 
 
-def check_positive(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
-    return float(value)
+def check_shift(name: str, value) -> float:
+    """A timestep shift in [:data:`MIN_SHIFT`, :data:`MAX_SHIFT`] (s > 1 spends more steps near the noise)."""
+    x = _real(value)
+    if x is None or not MIN_SHIFT <= x <= MAX_SHIFT:
+        raise ValueError(f"{name}: expected a timestep shift >= {MIN_SHIFT:g} and <= {MAX_SHIFT:g} (3 in the paper), "
+                         f"got {value!r}")
+    return x
 
 
 def check_generator(generator, batch_size: int) -> None:
@@ -204,6 +268,7 @@ def check_noise(name: str, value, shape: tuple) -> torch.Tensor | None:
         return None
     if not isinstance(value, torch.Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor of shape {shape}, got {type(value).__name__}")
+    check_not_meta(name, value)
     if tuple(value.shape) != shape:
         flat = (shape[0] * shape[1], *shape[2:]) if len(shape) == 4 and name == "latents" else None
         if tuple(value.shape) != flat:
@@ -237,12 +302,13 @@ SELECT_NAMES = ("medoid",)  # built-in choices of ``select`` that can be stored 
 
 
 def check_num_trajectories(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    n = _integer(value)
+    if n is None or n < 1:
         raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
-    return value
+    return n
 
 
-_CHECKS = {"num_inference_steps": check_steps, "timestep_shift": check_positive,
+_CHECKS = {"num_inference_steps": check_steps, "timestep_shift": check_shift,
            "text_guidance_scale": check_scale, "image_guidance_scale": check_scale,
            "num_trajectories": check_num_trajectories}
 
@@ -286,7 +352,7 @@ def check_future_settings(future: dict, config: VegaConfig, generate: bool) -> d
         if config.world_model == "none":
             raise ValueError("generate_future_image: this model has no world model (config.world_model='none')")
         out["num_inference_steps"] = check_steps("future_num_inference_steps", future["num_inference_steps"])
-        out["timestep_shift"] = check_positive("future_timestep_shift", future["timestep_shift"])
+        out["timestep_shift"] = check_shift("future_timestep_shift", future["timestep_shift"])
         out["scales"] = tuple(check_scale(f"future_{k}_guidance_scale", v)
                               for k, v in zip(("text", "image", "action"), future["scales"]))
     return out
@@ -297,12 +363,13 @@ def future_frame_index(config: VegaConfig, value) -> int | None:
     plan end); None for the other world models, whose frame is fixed."""
     if value is None:
         return config.action_horizon - 1 if config.world_model == "random_frame" else None
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < config.action_horizon:
+    index = _integer(value)
+    if index is None or not 0 <= index < config.action_horizon:
         raise ValueError(f"future_frame_index: expected an integer in [0, {config.action_horizon}), got {value!r}")
     if config.world_model != "random_frame":
         raise ValueError(f"future_frame_index: only used with config.world_model='random_frame' (this model "
                          f"predicts {config.world_model!r}); pass None")
-    return value
+    return index
 
 
 def check_callback(callback, tensor_inputs, allowed) -> list:
@@ -323,3 +390,35 @@ def check_callback(callback, tensor_inputs, allowed) -> list:
         raise ValueError(f"callback_on_step_end_tensor_inputs: {bad} are not tensors of this pipeline; expected a "
                          f"subset of {list(allowed)}")
     return names
+
+
+# ------------------------------------------------------------------------------------------------ outputs
+def check_velocity_output(kind: str, step: int, raw: torch.Tensor, guided: torch.Tensor) -> None:
+    """After the model call of denoising step ``step``: the raw (B, contexts, ...) and the guided ``kind``
+    velocities are finite (a NaN there would silently become a NaN plan / image)."""
+    if torch.isfinite(guided).all():  # a non-finite raw velocity reaches the guided one: one device sync per step
+        return
+    if not torch.isfinite(raw).all():
+        raise ValueError(f"the model's {kind} velocities are not finite at step {step}; check the weights (NaN / inf "
+                         "parameters, or values beyond the range of the model's dtype)")
+    raise ValueError(f"the guided {kind} velocities are not finite at step {step}; lower the guidance scales")
+
+
+def check_callback_output(out: dict, tensors: dict, step: int) -> None:
+    """The tensors a ``callback_on_step_end`` returned replace the loop's: same shape, finite values."""
+    for name, value in out.items():
+        want = tuple(tensors[name].shape)
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) != want:
+            got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise ValueError(f"callback_on_step_end: returned {name} {got} at step {step}, expected a tensor {want}")
+        if not torch.isfinite(value).all():
+            raise ValueError(f"callback_on_step_end: returned {name} that are not finite at step {step}")
+
+
+def check_plan_output(actions: torch.Tensor, trajectories: torch.Tensor) -> None:
+    """The last guard before plans are returned: (B, N, T, A) actions and poses are finite."""
+    if not torch.isfinite(actions).all():
+        raise ValueError("the sampled actions are not finite; check the weights and callback_on_step_end")
+    if not torch.isfinite(trajectories).all():
+        raise ValueError("the trajectories are not finite after de-normalising the actions; check "
+                         "config.action_mean / config.action_std (and past_actions)")

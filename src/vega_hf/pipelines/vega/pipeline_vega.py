@@ -24,7 +24,8 @@ tensors)`` may read or replace ``latents`` (the action loop) or ``future_image_l
 setting ``pipe._interrupt = True`` there stops denoising (the call returns the plans as they are, no image).
 
 Outputs: trajectories (B, N, T, 3) poses (x, y, heading) in the current ego frame (metres, radians);
-actions: the same plans as normalised per-step deltas.
+actions: the same plans as normalised per-step deltas. Never NaN / inf: a non-finite velocity, callback tensor or
+plan raises a ValueError saying which (bounds of the arguments: :mod:`.input_checks`).
 """
 
 from __future__ import annotations
@@ -43,8 +44,9 @@ from ...models.vega.sequence import clean_action_block, noisy_action_block, nois
 from ...models.vega.tokenization import check_tokenizer
 from .folder import FolderFormatMixin
 from .guidance import choose_plans, guide_actions, guide_image
-from .input_checks import (PAPER_SAMPLING, check_call_settings, check_callback, check_future_settings,
-                           check_generator, check_noise, check_request, check_sampling)
+from .input_checks import (PAPER_SAMPLING, check_call_settings, check_callback, check_callback_output,
+                           check_future_settings, check_generator, check_noise, check_plan_output, check_request,
+                           check_sampling, check_velocity_output)
 from .pipeline_output import VegaPipelineOutput
 from .prefix_cache import CachedEvaluator, build_prefix, scene_sequences
 from .scheduling import retrieve_timesteps
@@ -157,7 +159,9 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
         if callback is None:
             return tensors
         out = callback(self, step, timestep, {k: v for k, v in tensors.items() if k in names})
-        return {**tensors, **{k: v for k, v in (out or {}).items() if k in tensors}}
+        out = {k: v for k, v in (out or {}).items() if k in tensors}
+        check_callback_output(out, tensors, step)
+        return {**tensors, **out}
 
     def sample_actions(self, evaluator, table, noise, contexts, num_inference_steps, timestep_shift, text_scale,
                        image_scale, callback=None, callback_names=()) -> torch.Tensor:
@@ -177,9 +181,10 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
             for i, ts in enumerate(timesteps):
                 if self.interrupt:
                     break
-                v = evaluator.velocities(chunk).action.to(x.device).reshape(b, c, n, t, a)
-                parts = dict(zip(contexts, v.unbind(1)))
+                raw = evaluator.velocities(chunk).action.to(x.device).reshape(b, c, n, t, a)
+                parts = dict(zip(contexts, raw.unbind(1)))
                 v = guide_actions(parts["cond"], parts.get("no_text"), parts.get("no_image"), text_scale, image_scale)
+                check_velocity_output("action", i, raw, v)
                 x = sched.step(v, ts, x).prev_sample
                 x = self._step_end(callback, callback_names, i, ts, {"latents": x})["latents"]
                 if i < len(timesteps) - 1:
@@ -227,10 +232,11 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
             for i, ts in enumerate(timesteps):
                 if self.interrupt:
                     break
-                v = ext.velocities(chunk).image.to(x.device).reshape(b, len(names), n_tok, d)
-                parts = dict(zip(names, v.unbind(1)))
+                raw = ext.velocities(chunk).image.to(x.device).reshape(b, len(names), n_tok, d)
+                parts = dict(zip(names, raw.unbind(1)))
                 v = guide_image(parts["cond"], parts.get("no_text"), parts.get("no_image"), parts.get("no_action"),
                                 text_scale, image_scale, action_scale)
+                check_velocity_output("image", i, raw, v)
                 x = sched.step(v, ts, x).prev_sample
                 if callback is not None:  # the callback sees (B, C, h, w) latents, as future_image_latents
                     z = self._step_end(callback, callback_names, i, ts, {"future_image_latents": as_latents(x)})
@@ -289,18 +295,19 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
                 (t = -1.5, -1.0, -0.5, 0 s): PIL RGB images, (H, W, 3) uint8 arrays or (3, H, W) tensors
                 (uint8 or float in [0, 1]), as a list or one (K, ...) array; or a batch: a list of such
                 lists / a (B, K, ...) array. All frames of a call must have one size.
-            instruction: a string (every scene), a list of B strings, or None (the default instruction).
-                Longer than ``config.max_instruction_tokens`` tokens: truncated, with a warning.
-            num_inference_steps / timestep_shift: points of the shifted action grid (>= 2; N - 1 model
-                evaluations) and its shift s > 0 (20 and 3 in the paper), set on ``self.scheduler``.
-            text_guidance_scale / image_guidance_scale: nested action CFG (>= 1; 1 switches a stage off; 4 and
-                2 in the paper).
+            instruction: a string (every scene), a list of B strings, or None (the default instruction); text
+                only (marker text such as "<|im_end|>" is encoded as ordinary text). Longer than
+                ``config.max_instruction_tokens`` tokens: truncated, with a warning.
+            num_inference_steps / timestep_shift: points of the shifted action grid (2 ... 1000; N - 1 model
+                evaluations) and its shift s in [0.01, 100] (20 and 3 in the paper), set on ``self.scheduler``.
+            text_guidance_scale / image_guidance_scale: nested action CFG (1 ... 20; 1 switches a stage off; 4 and
+                2 in the paper). Numpy scalars count as Python numbers.
             num_trajectories: N plans per scene from independent noise, sharing one prefix (1).
                 These five and ``select``, when None, take the folder's ``sampling`` value, else the paper's
                 (:attr:`sampling_defaults`).
             past_actions: with ``config.history_actions="interleave"``: raw past deltas (B, K-1, 3) (or
-                (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose;
-                :func:`vega_hf.past_actions_from_poses` computes them from the K past poses.
+                (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose
+                (|dx|, |dy| <= 50 m, |dtheta| <= pi); :func:`vega_hf.past_actions_from_poses` computes them.
             generate_future_image: also generate the world-model frame after the chosen plan.
             generator: a torch.Generator or one per scene (draw order: history posterior when sampled,
                 action noise, future-image noise).
@@ -359,6 +366,7 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
                                       callback_on_step_end, names).float().cpu()
         past = None if request.past_deltas is None else request.past_deltas[:, None]  # (B, 1, K-1, A): per plan
         trajectories = actions_to_plan(actions.double(), config, past)
+        check_plan_output(actions, trajectories)  # never a NaN / inf plan, whatever went wrong upstream
         scene_info = [request.scenes[i] if request.scenes[i] is not None else {
             "index": i, "instruction": request.instructions[i] or config.default_instruction,
             "images": request.frames[i]} for i in range(b)]
