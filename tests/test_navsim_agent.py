@@ -1,4 +1,8 @@
-"""VegaAgent against the NAVSIM devkit STAND-IN in tests/navsim_standin (the devkit is not installable here)."""
+"""VegaAgent against the NAVSIM devkit STAND-IN in tests/navsim_standin (the devkit is not installable here).
+
+tests/test_navsim_standin_fixture.py keeps the stand-in equal to the recorded devkits (v1.1 and main);
+tools/navsim_devkit_check runs the agent inside the real ones.
+"""
 
 import importlib
 import inspect
@@ -23,9 +27,9 @@ def devkit(request):
     sys.path.insert(0, STANDIN)
     for name in [m for m in sys.modules if m.split(".")[0] in ("navsim", "nuplan")]:
         del sys.modules[name]
-    import navsim.agents.abstract_agent as aa
+    import navsim
 
-    aa.API_VERSION = version
+    navsim.API_VERSION = version
     import vega_hf.eval.navsim.agent as agent_module
 
     agent_module = importlib.reload(agent_module)
@@ -59,11 +63,11 @@ def agent_input(dc, frames=4):
     statuses = [dc.EgoStatus(np.array([-5.0 * (3 - i), 0.0, 0.0]), np.array([10.0, 0.0]), np.zeros(2),
                              np.array([0, 1, 0, 0])) for i in range(4)]
     cams = [dc.Cameras(cam_f0=dc.Camera(image=np.full((36, 64, 3), 40 * i, np.uint8))) for i in range(frames)]
-    return dc.AgentInput(ego_statuses=statuses, cameras=cams)
+    return dc.AgentInput(ego_statuses=statuses, cameras=cams, lidars=[None] * 4)
 
 
-def scene(dc, token):
-    return dc.Scene(dc.SceneMetadata("log", "scene", "map", token))
+def scene(dc, token, **links):
+    return dc.Scene(dc.SceneMetadata("log", "scene", "map", token, 4, 10, **links))
 
 
 @pytest.mark.parametrize("devkit", [1, 2], indirect=True)
@@ -129,22 +133,87 @@ def test_bad_inputs(devkit):
         agent.compute_trajectory(agent_input(devkit.dc, frames=2))
 
 
-def test_write_submission_v1_structure(devkit, tmp_path):
+@pytest.mark.parametrize("devkit", [1, 2], indirect=True)
+def test_write_submission_in_the_installed_devkits_layout(devkit, tmp_path):
     poses = np.stack([np.arange(1, 9) * 4.0, np.zeros(8), np.zeros(8)], -1)
     path = devkit.module.write_submission({"aaaa": poses, "bbbb": devkit.dc.Trajectory(poses * 0.5)},
                                           tmp_path / "sub" / "submission.pkl", "team", ["A. Author"],
                                           "a@b.c", "Uni", "DE")
     with open(path, "rb") as f:  # we wrote this file ourselves in this test
         sub = pickle.load(f)
-    assert set(sub) == {"team_name", "authors", "email", "institution", "country / region", "predictions"}
-    assert isinstance(sub["predictions"], list) and len(sub["predictions"]) == 1
-    preds = sub["predictions"][0]
+    keys = ["predictions"] if devkit.version == 1 else ["first_stage_predictions", "second_stage_predictions"]
+    assert set(sub) == {"team_name", "authors", "email", "institution", "country / region", *keys}
+    assert all(isinstance(sub[k], list) and len(sub[k]) == 1 for k in keys)  # one seed per stage
+    preds = sub[keys[0]][0]
     assert isinstance(preds["aaaa"], devkit.dc.Trajectory)
     np.testing.assert_array_equal(preds["aaaa"].poses, poses)
     np.testing.assert_array_equal(preds["bbbb"].poses, poses * 0.5)
+    if devkit.version == 2:
+        assert sub["second_stage_predictions"] == [{}]
     with pytest.raises(ValueError, match="predictions"):
         devkit.module.write_submission({"x": np.zeros((4, 3))}, tmp_path / "s.pkl", "t", "a", "e", "i", "c")
     assert not list((tmp_path / "sub").glob(".*.tmp"))
+
+
+def test_write_submission_both_layouts_explicitly(devkit, tmp_path):
+    poses = np.zeros((8, 3))
+    second = {"cccc": poses + 1.0}
+    path = devkit.module.write_submission({"aaaa": poses}, tmp_path / "v2.pkl", "t", "a", "e", "i", "c",
+                                          second_stage=second, submission_format="v2")
+    with open(path, "rb") as f:  # written by this test
+        sub = pickle.load(f)
+    assert list(sub["first_stage_predictions"][0]) == ["aaaa"]
+    np.testing.assert_array_equal(sub["second_stage_predictions"][0]["cccc"].poses, poses + 1.0)
+    path = devkit.module.write_submission({"aaaa": poses}, tmp_path / "v1.pkl", "t", "a", "e", "i", "c",
+                                          submission_format="v1")
+    with open(path, "rb") as f:  # written by this test
+        assert "predictions" in pickle.load(f)
+    with pytest.raises(ValueError, match="second_stage"):
+        devkit.module.write_submission({"aaaa": poses}, tmp_path / "x.pkl", "t", "a", "e", "i", "c",
+                                       second_stage=second, submission_format="v1")
+    with pytest.raises(ValueError, match="second_stage"):
+        devkit.module.write_submission({"aaaa": poses}, tmp_path / "x.pkl", "t", "a", "e", "i", "c",
+                                       second_stage={"d": np.zeros((3, 3))}, submission_format="v2")
+    with pytest.raises(ValueError, match="submission_format"):
+        devkit.module.write_submission({"aaaa": poses}, tmp_path / "x.pkl", "t", "a", "e", "i", "c",
+                                       submission_format="v3")
+
+
+def test_synthetic_scenes_fall_back_to_their_original_scenes_annotation(devkit, tmp_path):
+    """navsim main: a second-stage scene has a token of its own; its annotation is that of the original scene."""
+    mapping = tmp_path / "map.json"
+    mapping.write_text(json.dumps({"orig": "Stop at the light.", "syn2": "Turn left."}))
+    pipe = FakePipe()
+    agent = devkit.module.VegaAgent(pipeline=pipe, annotations=str(mapping), requires_scene=True)
+    dc = devkit.dc
+    agent.compute_trajectory(agent_input(dc), scene(dc, "syn1", corresponding_original_initial_token="orig"))
+    agent.compute_trajectory(agent_input(dc), scene(dc, "syn2", corresponding_original_initial_token="orig"))
+    agent.compute_trajectory(agent_input(dc), scene(dc, "syn3", corresponding_original_initial_token="none"))
+    assert [c["instruction"][0] for c in pipe.calls] == [
+        "Stop at the light.", "Turn left.", devkit.module.DEFAULT_INSTRUCTION]  # own token first
+
+
+@pytest.mark.parametrize("devkit", [1, 2], indirect=True)
+def test_plan_scenes_looks_instructions_up_by_token(devkit, tmp_path):
+    """The offline loop: tokens from a scene loader, no Scene (building one needs the nuPlan maps)."""
+    mapping = tmp_path / "map.json"
+    mapping.write_text(json.dumps({"aaaa": "Stop at the light."}))
+    loader = SimpleNamespace(tokens=["aaaa", "bbbb"], get_agent_input_from_token=lambda t: agent_input(devkit.dc))
+    pipe = FakePipe()
+    agent = devkit.module.VegaAgent(pipeline=pipe, annotations=str(mapping))  # requires_scene not needed
+    plans = devkit.module.plan_scenes(agent, loader)
+    assert list(plans) == ["aaaa", "bbbb"] and isinstance(plans["aaaa"], devkit.dc.Trajectory)
+    assert [c["instruction"][0] for c in pipe.calls] == ["Stop at the light.", devkit.module.DEFAULT_INSTRUCTION]
+    assert list(devkit.module.plan_scenes(agent, loader, ["bbbb"])) == ["bbbb"]
+
+
+def test_a_sampling_other_than_the_plan_grid_is_refused_up_front(devkit):
+    """The devkit's Trajectory asserts len(poses) == num_poses: refuse at construction, not per scene in scoring."""
+    ts = devkit.module.TrajectorySampling
+    for bad in (ts(num_poses=10, interval_length=0.5), ts(time_horizon=4, interval_length=0.1)):
+        with pytest.raises(ValueError, match="trajectory_sampling"):
+            devkit.module.VegaAgent(pipeline=FakePipe(), trajectory_sampling=bad)
+    devkit.module.VegaAgent(pipeline=FakePipe(), trajectory_sampling=ts(num_poses=8, time_horizon=4.0))
 
 
 def test_module_imports_without_the_devkit():

@@ -1,2 +1,3 @@
-"""Hydra configs for the NAVSIM devkit: add ``'hydra.searchpath=[pkg://vega_hf.navsim_configs]'`` and use
-``agent=vega_agent`` (see :mod:`vega_hf.eval.navsim.agent`)."""
+"""Hydra configs for the NAVSIM devkit: use ``agent=vega_agent`` with
+``'hydra.searchpath=[pkg://navsim.planning.script.config.common,pkg://vega_hf.navsim_configs]'`` (the search path
+replaces the devkit's own list, so keep its ``common`` entry). See :mod:`vega_hf.eval.navsim.agent`."""

@@ -2,27 +2,32 @@
 
 The devkit is optional: without it this module still imports, ``HAVE_NAVSIM`` is False and ``VegaAgent``
 raises an ImportError that says what to install. With it, ``VegaAgent`` subclasses the devkit's
-``AbstractAgent`` and works with both constructors (v1 ``(requires_scene)``, v2 ``(trajectory_sampling,
-requires_scene)``).
+``AbstractAgent`` and works with both constructors (navsim v1.1 ``(requires_scene)``, navsim main / 2.x
+``(trajectory_sampling, requires_scene)``); tools/navsim_devkit_check runs it inside both devkits.
 
 What the agent does per scene: takes the 4 CAM_F0 history frames (current last) from the ``AgentInput``,
 picks the instruction (from an annotation file by scene token, which NAVSIM only hands over with
-``requires_scene=True``; otherwise, or for tokens without one, the default instruction), runs the pipeline
-and returns the chosen plan as a ``Trajectory`` of 8 poses at 0.5 s. ``compute_trajectory`` is overridden
-(the devkit's default would build features and call ``.numpy()`` on a CPU tensor). The scene is only read
-for its token, never for its future.
+``requires_scene=True``, or by ``token=`` in an offline loop such as :func:`plan_scenes`; otherwise, or for tokens
+without one, the default instruction), runs the pipeline and returns the chosen plan as a ``Trajectory`` of 8
+poses at 0.5 s. ``compute_trajectory`` is overridden (the devkit's default would build features and call
+``.numpy()`` on a CPU tensor). The scene is only read for its token, never for its future.
 
-Run it with the devkit (the yaml ships in ``vega_hf/navsim_configs/agent/vega_agent.yaml``)::
+Run it with the devkit (the yaml ships in ``vega_hf/navsim_configs/agent/vega_agent.yaml``). ``hydra.searchpath``
+replaces the devkit's own list, so it must keep the devkit's ``common`` configs::
 
     python $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_pdm_score.py \\
-        'hydra.searchpath=[pkg://vega_hf.navsim_configs]' agent=vega_agent \\
-        agent.pipeline_path=/path/to/vega-pipeline \\
+        'hydra.searchpath=[pkg://navsim.planning.script.config.common,pkg://vega_hf.navsim_configs]' \\
+        agent=vega_agent agent.pipeline_path=/path/to/vega-pipeline \\
         agent.annotations=/path/to/navtest_instructions.jsonl agent.requires_scene=true \\
         train_test_split=navtest worker=sequential experiment_name=vega_navtest
 
 ``worker=sequential`` keeps one pipeline on one GPU (a multi-process worker would load one per process).
-For an offline v1 submission, collect ``{token: agent.compute_trajectory(...).poses}`` and call
-:func:`write_submission`.
+
+Submissions: the devkit's ``run_create_submission_pickle.py`` refuses ``requires_scene=True`` agents, so every
+scene gets the default instruction there. To submit with instructions, plan in your own loop with
+:func:`plan_scenes` (tokens, no ``Scene``: building one needs the nuPlan maps) and call :func:`write_submission`,
+which writes the v1.1 layout (``predictions``) or the navsim main layout (``first_stage_predictions`` /
+``second_stage_predictions``), by default the one of the installed devkit.
 """
 
 from __future__ import annotations
@@ -53,6 +58,8 @@ except ImportError:
     HAVE_NAVSIM = False
 
 NUM_HISTORY = 4
+NUM_POSES, INTERVAL_S = 8, 0.5  # the plan grid of every Vega model: 8 poses 0.5 s apart (4 s)
+SUBMISSION_KEYS = {"v1": ("predictions",), "v2": ("first_stage_predictions", "second_stage_predictions")}
 NAVSIM_MISSING = ("the NAVSIM devkit is not installed: install navsim (github.com/autonomousvision/navsim) "
                   "and nuplan-devkit to use VegaAgent / write_submission")
 
@@ -82,6 +89,35 @@ def load_instructions(path, source: str = "vlm") -> dict[str, str]:
         if text:
             out[token] = text
     return out
+
+
+def devkit_api_version() -> int:
+    """2 for a devkit whose ``AbstractAgent`` takes ``trajectory_sampling`` (navsim main / 2.x), else 1 (v1.1)."""
+    if not HAVE_NAVSIM:
+        raise ImportError(NAVSIM_MISSING)
+    return 2 if "trajectory_sampling" in inspect.signature(AbstractAgent.__init__).parameters else 1
+
+
+def _check_sampling(sampling) -> None:
+    """Refuse a sampling other than Vega's plan grid now: the devkit's ``Trajectory`` asserts that the number of
+    poses matches it, which would otherwise fail every scene, one by one, at scoring time."""
+    if sampling is None:
+        return
+    num, dt = getattr(sampling, "num_poses", None), getattr(sampling, "interval_length", None)
+    if num != NUM_POSES or dt is None or abs(float(dt) - INTERVAL_S) > 1e-9:
+        raise ValueError(f"trajectory_sampling: Vega plans {NUM_POSES} poses {INTERVAL_S} s apart (time_horizon=4, "
+                         f"interval_length=0.5), got num_poses={num}, interval_length={dt}")
+
+
+def scene_tokens(scene) -> list[str]:
+    """Tokens under which a scene's instruction may be annotated, best first.
+
+    A scene's own ``initial_token``; for a navsim main synthetic (second-stage) scene, whose token no annotation
+    file knows, also ``corresponding_original_initial_token``: the original scene of the same log and time.
+    """
+    meta = getattr(scene, "scene_metadata", None)
+    names = ("initial_token", "corresponding_original_initial_token")
+    return [t for t in (getattr(meta, n, None) for n in names) if t]
 
 
 def _history_deltas(agent_input) -> np.ndarray:
@@ -120,10 +156,10 @@ class VegaAgent(AbstractAgent):
             raise ValueError(f"num_trajectories: expected >= 1, got {num_trajectories}")
         if trajectory_sampling is None and TrajectorySampling is not None:
             trajectory_sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
-        params = inspect.signature(AbstractAgent.__init__).parameters
-        if "trajectory_sampling" in params:  # NAVSIM v2
+        _check_sampling(trajectory_sampling)
+        if devkit_api_version() == 2:  # navsim main
             super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=requires_scene)
-        else:  # NAVSIM v1
+        else:  # navsim v1.1
             super().__init__(requires_scene=requires_scene)
         self._sampling = trajectory_sampling
         self.pipeline_path = pipeline_path
@@ -137,8 +173,9 @@ class VegaAgent(AbstractAgent):
         self._pipe = pipeline
         self._instructions: dict[str, str] | None = None
         if annotations is not None and not requires_scene:
-            logger.warning("VegaAgent: annotations are looked up by scene token, which NAVSIM only passes with "
-                           "requires_scene=True; every scene will get the default instruction")
+            logger.warning("VegaAgent: annotations are looked up by scene token, which the devkit only passes with "
+                           "requires_scene=True; without it only token= (plan_scenes) finds them, every scene the "
+                           "devkit plans gets the default instruction")
 
     # -- devkit interface ----------------------------------------------------------------------------------
     def name(self) -> str:
@@ -162,18 +199,32 @@ class VegaAgent(AbstractAgent):
             device = self.device_name or ("cuda" if torch.cuda.is_available() else "cpu")
             dtype = getattr(torch, self.torch_dtype)
             self._pipe = VegaPipeline.from_pretrained(self.pipeline_path, dtype=dtype).to(device)
-        if self.annotations_path is not None and self._instructions is None:
-            self._instructions = load_instructions(self.annotations_path, self.instruction_source)
+            self._pipe.set_progress_bar_config(disable=True)  # one bar per scene would flood the devkit's log
+        self._load_instructions()
 
-    def instruction_for(self, scene=None) -> str:
-        """The annotation of the scene's token, else the default instruction."""
-        if scene is None or not self._instructions:
-            return DEFAULT_INSTRUCTION
-        token = getattr(getattr(scene, "scene_metadata", None), "initial_token", None)
-        return self._instructions.get(token, DEFAULT_INSTRUCTION)
+    def _load_instructions(self) -> dict[str, str]:
+        if self._instructions is None:
+            self._instructions = ({} if self.annotations_path is None
+                                  else load_instructions(self.annotations_path, self.instruction_source))
+        return self._instructions
 
-    def compute_trajectory(self, agent_input, scene=None):
-        """Plan one scene on the pipeline's device -> ``Trajectory`` of 8 poses (x, y, heading) at 0.5 s."""
+    def instruction_for(self, scene=None, token: str | None = None) -> str:
+        """The annotation of ``token``, else of the scene's tokens (:func:`scene_tokens`), else the default."""
+        instructions = self._load_instructions()
+        tokens = ([token] if token else []) + (scene_tokens(scene) if scene is not None else [])
+        for t in tokens:
+            if t in instructions:
+                logger.debug("VegaAgent: scene %s -> instruction of %s", tokens[0], t)
+                return instructions[t]
+        logger.debug("VegaAgent: scene %s -> the default instruction", tokens[0] if tokens else None)
+        return DEFAULT_INSTRUCTION
+
+    def compute_trajectory(self, agent_input, scene=None, token: str | None = None):
+        """Plan one scene on the pipeline's device -> ``Trajectory`` of 8 poses (x, y, heading) at 0.5 s.
+
+        The devkit calls ``(agent_input)`` or, with ``requires_scene``, ``(agent_input, scene)``; an offline loop
+        may pass the scene's ``token`` instead of a ``Scene`` for the instruction lookup.
+        """
         if self._pipe is None:
             self.initialize()
         from PIL import Image
@@ -189,7 +240,7 @@ class VegaAgent(AbstractAgent):
         import torch
 
         generator = torch.Generator("cpu").manual_seed(self.seed)
-        out = self._pipe(images=[frames], instruction=[self.instruction_for(scene)],
+        out = self._pipe(images=[frames], instruction=[self.instruction_for(scene, token)],
                          num_trajectories=self.num_trajectories, generator=generator, **kwargs)
         traj = out.trajectories
         traj = traj.detach().float().cpu().numpy() if hasattr(traj, "detach") else np.asarray(traj)
@@ -203,31 +254,61 @@ class VegaAgent(AbstractAgent):
         return Trajectory(poses)
 
 
-def write_submission(predictions: dict, path, team_name: str, authors, email: str, institution: str,
-                     country: str) -> Path:
-    """Write a NAVSIM v1 ``submission.pkl`` for ``run_pdm_score_from_submission.py``.
+def plan_scenes(agent: VegaAgent, scene_loader, tokens=None) -> dict:
+    """Plan scenes of a devkit ``SceneLoader`` (v1.1 or main) -> {token: Trajectory}, instructions looked up by token.
 
-    Args:
-        predictions: token -> ``Trajectory`` or (8, 3) poses in the ego frame.
-        path: output file (written via a temporary file and ``os.replace``).
-        team_name, authors (str or list), email, institution, country: the submission header.
-    Returns:
-        the path. Structure: ``{"team_name", "authors", "email", "institution", "country / region",
-        "predictions": [{token: Trajectory}]}`` (the devkit's, one dict inside a list).
+    The offline way to a submission with instructions: no ``Scene`` is built (that needs the nuPlan maps) and
+    ``requires_scene`` need not be set. ``tokens``: default every token of the loader; on navsim main pass
+    ``scene_loader.tokens_stage_one`` and ``scene_loader.reactive_tokens_stage_two`` for the two stages. A failing
+    scene raises (the devkit's own loop would log it and leave the token out of the submission).
     """
-    if not HAVE_NAVSIM:
-        raise ImportError(NAVSIM_MISSING)
-    if not isinstance(predictions, dict) or not predictions:
-        raise ValueError("predictions: expected a non-empty dict token -> Trajectory or (8, 3) poses")
+    tokens = list(scene_loader.tokens if tokens is None else tokens)
+    return {t: agent.compute_trajectory(scene_loader.get_agent_input_from_token(t), token=t) for t in tokens}
+
+
+def _checked_predictions(predictions: dict, name: str, allow_empty: bool = False) -> dict:
+    """token -> devkit ``Trajectory`` from Trajectories or finite (8, 3) poses."""
+    if not isinstance(predictions, dict) or not (predictions or allow_empty):
+        raise ValueError(f"{name}: expected a non-empty dict token -> Trajectory or (8, 3) poses")
     out = {}
     for token, traj in predictions.items():
         poses = np.asarray(traj.poses if hasattr(traj, "poses") else traj, dtype=np.float64)
-        if poses.shape != (8, 3) or not np.isfinite(poses).all():
-            raise ValueError(f"predictions[{token!r}]: expected finite (8, 3) poses, got shape {poses.shape}")
+        if poses.shape != (NUM_POSES, 3) or not np.isfinite(poses).all():
+            raise ValueError(f"{name}[{token!r}]: expected finite ({NUM_POSES}, 3) poses, got shape {poses.shape}")
         out[str(token)] = traj if hasattr(traj, "poses") else Trajectory(poses)
+    return out
+
+
+def write_submission(predictions: dict, path, team_name: str, authors, email: str, institution: str,
+                     country: str, *, second_stage: dict | None = None, submission_format: str | None = None) -> Path:
+    """Write a NAVSIM ``submission.pkl`` as the devkit's ``run_create_submission_pickle.py`` does.
+
+    Args:
+        predictions: token -> ``Trajectory`` or (8, 3) poses in the ego frame (navsim main: the first stage).
+        path: output file (written via a temporary file and ``os.replace``).
+        team_name, authors (str or list), email, institution, country: the submission header.
+        second_stage: navsim main only: token -> plan for the second-stage (synthetic) scenes; default none.
+        submission_format: "v1" (navsim v1.1: ``predictions``) or "v2" (navsim main: ``first_stage_predictions``
+            and ``second_stage_predictions``); default the installed devkit's.
+    Returns:
+        the path. Structure: ``{"team_name", "authors", "email", "institution", "country / region", <keys>}``,
+        each prediction key holding one dict token -> Trajectory inside a list (one seed), as the devkit's
+        ``run_pdm_score_from_submission.py`` of that version reads it.
+    """
+    if not HAVE_NAVSIM:
+        raise ImportError(NAVSIM_MISSING)
+    if submission_format is None:
+        submission_format = "v2" if devkit_api_version() == 2 else "v1"
+    if submission_format not in SUBMISSION_KEYS:
+        raise ValueError(f"submission_format: expected one of {sorted(SUBMISSION_KEYS)}, got {submission_format!r}")
+    if submission_format == "v1" and second_stage is not None:
+        raise ValueError("second_stage: the v1 submission (navsim v1.1) has one stage only")
+    stages = [_checked_predictions(predictions, "predictions")]
+    if submission_format == "v2":
+        stages.append(_checked_predictions({} if second_stage is None else second_stage, "second_stage", True))
     submission = {"team_name": team_name, "authors": list(authors) if not isinstance(authors, str) else [authors],
-                  "email": email, "institution": institution, "country / region": country,
-                  "predictions": [out]}
+                  "email": email, "institution": institution, "country / region": country}
+    submission.update({key: [stage] for key, stage in zip(SUBMISSION_KEYS[submission_format], stages)})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path, "wb") as f:

@@ -1,5 +1,6 @@
 # VegaAgent for the NAVSIM devkit (v1 and v2). Use with
-#   run_pdm_score.py 'hydra.searchpath=[pkg://vega_hf.navsim_configs]' agent=vega_agent \
+#   run_pdm_score.py 'hydra.searchpath=[pkg://navsim.planning.script.config.common,pkg://vega_hf.navsim_configs]' \
+#       agent=vega_agent \
 #       agent.pipeline_path=/path/to/vega-pipeline worker=sequential ...
 # Instructions by scene token need agent.annotations=FILE and agent.requires_scene=true.
 _target_: vega_hf.VegaAgent  # the public name: stays valid when modules move

@@ -1,14 +1,15 @@
 """STAND-IN of ``navsim.agents.abstract_agent.AbstractAgent`` (tests/navsim_standin/README.md).
 
-``API_VERSION`` switches between the v1 constructor ``__init__(requires_scene=False)`` and the v2 one
-``__init__(trajectory_sampling, requires_scene=False)``; tests set it and reload the adapter.
+``navsim.API_VERSION`` picks the constructor: v1 ``__init__(requires_scene=False)`` (navsim v1.1), v2
+``__init__(trajectory_sampling, requires_scene=False)`` (navsim main). Checked against the recorded devkit by
+tests/test_navsim_standin_fixture.py.
 """
 
 from abc import ABC, abstractmethod
 
 import torch
 
-API_VERSION = 2
+import navsim
 
 
 class _AgentV1(torch.nn.Module, ABC):
@@ -37,5 +38,5 @@ class _AgentV2(_AgentV1):
 
 def __getattr__(name):
     if name == "AbstractAgent":
-        return _AgentV2 if API_VERSION == 2 else _AgentV1
+        return _AgentV2 if navsim.API_VERSION == 2 else _AgentV1
     raise AttributeError(name)
