@@ -79,3 +79,9 @@ def training_batch(config: VegaConfig, tokenizer, num_samples: int = 2, seed: in
             future_index=select_future_index(config, g) if config.world_model != "none" else None,
             generator=g, condition_dropout=condition_dropout, **inputs))
     return pack(samples, config)
+
+
+def frames(seed: int = 0, n: int = 4, size=(128, 72)) -> list:
+    """``n`` random (3, H, W) float frames in [0, 1] of ``size`` (W, H): one scene's history for pipeline tests."""
+    g = torch.Generator().manual_seed(seed)
+    return [torch.rand(3, size[1], size[0], generator=g) for _ in range(n)]

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, tiny_config, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_config, tiny_model, tiny_tokenizer, tiny_vae
 
 from vega_hf.models.vega.configuration_vega import SPECIAL_TOKENS, VegaConfig
 from vega_hf.models.vega.modeling_vega import VegaModel
@@ -59,13 +59,8 @@ def pipe_past(tok):
     return make_pipe(tok, history_actions="interleave")
 
 
-def frames(seed=1, n=4, size=(128, 72)):
-    g = torch.Generator().manual_seed(seed)
-    return [torch.rand(3, size[1], size[0], generator=g) for _ in range(n)]
-
-
 def plan(pipe, **kwargs):
-    args = dict(images=frames(), instruction=INSTRUCTIONS[1], num_inference_steps=3,
+    args = dict(images=frames(1), instruction=INSTRUCTIONS[1], num_inference_steps=3,
                 generator=torch.Generator().manual_seed(0))
     return pipe(**{**args, **kwargs})
 
@@ -372,16 +367,16 @@ def test_numpy_float_step_count_is_refused(pipe):
 @pytest.mark.parametrize("instruction, name", [("Turn \ud800 left", r"instruction\[0\]"),
                                                (["Go.", "\udfff"], r"instruction\[1\]")])
 def test_lone_surrogate_instruction_is_named(pipe, instruction, name):
-    images = frames() if isinstance(instruction, str) else [frames(1), frames(2)]
+    images = frames(1) if isinstance(instruction, str) else [frames(1), frames(2)]
     with pytest.raises(ValueError, match=rf"{name}: .*(surrogate|UTF-8)"):
         plan(pipe, images=images, instruction=instruction)
 
 
 def test_meta_device_inputs_are_named(pipe, pipe_past):
     with pytest.raises(ValueError, match=r"images\[0\]\[0\]: .*meta"):
-        plan(pipe, images=[f.to("meta") for f in frames()])
+        plan(pipe, images=[f.to("meta") for f in frames(1)])
     with pytest.raises(ValueError, match=r"images: .*meta"):
-        plan(pipe, images=torch.stack(frames()).to("meta"))
+        plan(pipe, images=torch.stack(frames(1)).to("meta"))
     with pytest.raises(ValueError, match=r"latents: .*meta"):
         plan(pipe, latents=torch.zeros(1, 1, 8, 3, device="meta"))
     with pytest.raises(ValueError, match=r"past_actions: .*meta"):

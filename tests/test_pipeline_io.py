@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from diffusers import DiffusionPipeline, FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_model, tiny_tokenizer, tiny_vae
 from PIL import Image
 
 from vega_hf.commands import cli
@@ -32,11 +32,6 @@ def make_pipe(tok, seed=0, attn_implementation="eager", **overrides):
 def pipe(tok):
     # sdpa: the attention a reloaded model gets by default (eager vs sdpa differ by float rounding).
     return make_pipe(tok, attn_implementation="sdpa")
-
-
-def frames(seed=0, n=4, size=(128, 72)):
-    g = torch.Generator().manual_seed(seed)
-    return [torch.rand(3, size[1], size[0], generator=g) for _ in range(n)]
 
 
 def _plan(p, **kw):

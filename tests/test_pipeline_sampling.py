@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_model, tiny_tokenizer, tiny_vae
 
 from vega_hf.pipelines.vega.guidance import medoid_index
 from vega_hf.pipelines.vega.input_checks import PAPER_SAMPLING
@@ -26,11 +26,6 @@ def make_pipe(tok, sampling=None):
                         sampling=sampling)
     pipe.set_progress_bar_config(disable=True)
     return pipe
-
-
-def frames(seed, n=4, size=(128, 72)):
-    g = torch.Generator().manual_seed(seed)
-    return [torch.rand(3, size[1], size[0], generator=g) for _ in range(n)]
 
 
 def test_medoid_against_hand_computed_choices():

@@ -4,7 +4,7 @@ step-end callback / interrupt conventions: what the callback sees, what it may r
 import pytest
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_model, tiny_tokenizer, tiny_vae
 
 from vega_hf import VegaPipeline
 from vega_hf.pipelines.vega.scheduling import retrieve_timesteps
@@ -18,11 +18,6 @@ def pipe():
     p = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tiny_tokenizer())
     p.set_progress_bar_config(disable=True)
     return p
-
-
-def frames(seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return [torch.rand(3, 72, 128, generator=g) for _ in range(4)]
 
 
 def paper_grid(n, shift):
