@@ -85,3 +85,18 @@ def frames(seed: int = 0, n: int = 4, size=(128, 72)) -> list:
     """``n`` random (3, H, W) float frames in [0, 1] of ``size`` (W, H): one scene's history for pipeline tests."""
     g = torch.Generator().manual_seed(seed)
     return [torch.rand(3, size[1], size[0], generator=g) for _ in range(n)]
+
+
+def tiny_pipeline(tok, seed: int = 0, **overrides):
+    """A VegaPipeline of :func:`tiny_model` (``overrides`` go to its config), :func:`tiny_vae` and ``tok``, with
+    the zero-initialised image head (BAGEL's llm2vae) given random weights so image outputs carry a signal."""
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    from vega_hf import VegaPipeline
+
+    model = tiny_model(seed=seed, **overrides)
+    with torch.no_grad():
+        model.llm2vae.weight.normal_(0, 0.2, generator=torch.Generator().manual_seed(seed))
+    pipe = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tok)
+    pipe.set_progress_bar_config(disable=True)
+    return pipe

@@ -19,8 +19,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from diffusers import FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, frames, tiny_config, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_config, tiny_model, tiny_pipeline, tiny_tokenizer, tiny_vae
 
 from vega_hf.models.vega.configuration_vega import SPECIAL_TOKENS, VegaConfig
 from vega_hf.models.vega.modeling_vega import VegaModel
@@ -40,23 +39,14 @@ def tok():
     return tiny_tokenizer()
 
 
-def make_pipe(tok, seed=0, **overrides):
-    model = tiny_model(seed=seed, **overrides)
-    with torch.no_grad():  # llm2vae is zero-initialised (BAGEL); give the image head a signal
-        model.llm2vae.weight.normal_(0, 0.2, generator=torch.Generator().manual_seed(seed))
-    pipe = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tok)
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
-
-
 @pytest.fixture(scope="module")
 def pipe(tok):
-    return make_pipe(tok)
+    return tiny_pipeline(tok)
 
 
 @pytest.fixture(scope="module")
 def pipe_past(tok):
-    return make_pipe(tok, history_actions="interleave")
+    return tiny_pipeline(tok, history_actions="interleave")
 
 
 def plan(pipe, **kwargs):
@@ -265,7 +255,7 @@ def test_lone_surrogate_in_a_training_instruction_names_the_instruction(tok):
 
 # ============================================================================================ the pipeline call
 def test_injected_instruction_adds_no_special_ids_to_the_prefix(tok, monkeypatch):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     seen = []
     real = pipe.model.build_cache
 
@@ -320,7 +310,7 @@ def test_past_actions_at_the_bounds_plan_finite(pipe_past):
 
 
 def test_nan_weights_raise_instead_of_returning_a_nan_plan(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     with torch.no_grad():
         pipe.model.embed2act.weight[0, 0] = float("nan")
     with pytest.raises(ValueError, match=r"velocities are not finite at step 0; check the weights"):
@@ -328,7 +318,7 @@ def test_nan_weights_raise_instead_of_returning_a_nan_plan(tok):
 
 
 def test_nan_image_weights_raise_instead_of_returning_a_nan_image(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     with torch.no_grad():
         pipe.model.llm2vae.weight[0, 0] = float("nan")
     with pytest.raises(ValueError, match=r"image velocities are not finite at step 0; check the weights"):
@@ -336,7 +326,7 @@ def test_nan_image_weights_raise_instead_of_returning_a_nan_image(tok):
 
 
 def test_nan_in_a_config_mutated_after_checks_never_reaches_the_plan(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     pipe.model.config.action_std = [float("nan"), 1.0, 1.0]  # bypasses VegaConfig's own checks
     with pytest.raises(ValueError, match="not finite"):
         plan(pipe)

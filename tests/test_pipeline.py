@@ -6,12 +6,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from diffusers import FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, frames, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_pipeline, tiny_tokenizer
 
 from vega_hf.utils import poses as P
 from vega_hf.pipelines.vega.guidance import guide_actions, guide_image
-from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
 from vega_hf.models.vega.action_space import normalise
 from vega_hf.models.vega.image_processing import patchify, unpatchify
 from vega_hf.models.vega.packing import pack
@@ -21,15 +19,6 @@ from vega_hf.models.vega.sequence import build_context, clean_action_block, nois
 @pytest.fixture(scope="module")
 def tok():
     return tiny_tokenizer()
-
-
-def make_pipe(tok, seed=0, **overrides):
-    model = tiny_model(seed=seed, **overrides)
-    with torch.no_grad():  # llm2vae is zero-initialised (BAGEL); give the image head a signal to test with
-        model.llm2vae.weight.normal_(0, 0.2, generator=torch.Generator().manual_seed(seed))
-    pipe = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tok)
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
 
 
 def grid(n, shift):
@@ -69,7 +58,7 @@ def reference_actions(pipe, scenes, texts, noise, steps, shift, s_text, s_img, p
 @pytest.mark.parametrize("interleave", [False, True])
 def test_cached_sampling_equals_full_recompute_reference(tok, interleave):
     kw = dict(history_actions="interleave") if interleave else {}
-    pipe = make_pipe(tok, **kw)
+    pipe = tiny_pipeline(tok, **kw)
     scenes, texts = [frames(1), frames(2)], [INSTRUCTIONS[1], INSTRUCTIONS[3]]
     noise = torch.randn(2, 2, 8, 3, generator=torch.Generator().manual_seed(0))
     past_raw = np.array([[[1.0, 0.01, 0.0], [1.2, 0.0, 0.02], [1.1, -0.02, 0.01]]] * 2) if interleave else None
@@ -85,7 +74,7 @@ def test_cached_sampling_equals_full_recompute_reference(tok, interleave):
 
 
 def test_constant_velocity_prior_plans_are_the_actions_added_to_the_last_past_delta(tok):
-    pipe = make_pipe(tok, history_actions="interleave", action_prior="constant_velocity")
+    pipe = tiny_pipeline(tok, history_actions="interleave", action_prior="constant_velocity")
     std = torch.tensor(pipe.model.config.action_std, dtype=torch.float64)
     past = np.array([[[1.0, 0.01, 0.0], [1.2, 0.0, 0.02], [1.1, -0.02, 0.01]], np.zeros((3, 3))])
     noise = torch.randn(2, 2, 8, 3, generator=torch.Generator().manual_seed(0))
@@ -101,7 +90,7 @@ def test_constant_velocity_prior_plans_are_the_actions_added_to_the_last_past_de
 def test_denoising_steps_reuse_one_sequence_layout(tok, monkeypatch):
     """Routing, RoPE and the grouped mask are built once per sampling loop, not once per step (the values
     change, the layout does not); the cached-vs-reference tests above show the reused layout is right."""
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     calls = []
     original = pipe.model.sequence_layout
     monkeypatch.setattr(pipe.model, "sequence_layout", lambda *a, **k: calls.append(1) or original(*a, **k))
@@ -137,7 +126,7 @@ def reference_future(pipe, scene, text, plan, noise, steps, shift, scales):
 
 
 def test_future_image_equals_full_recompute_reference(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     scene, text = frames(3), INSTRUCTIONS[2]
     fnoise = torch.randn(1, 16, 4, 8, generator=torch.Generator().manual_seed(5))
     args = dict(num_inference_steps=3, generate_future_image=True, future_image_latents=fnoise,
@@ -154,7 +143,7 @@ def test_future_image_equals_full_recompute_reference(tok):
 
 
 def test_guidance_one_equals_conditional_only(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     scenes, texts = [frames(4)], [INSTRUCTIONS[4]]
     noise = torch.randn(1, 2, 8, 3, generator=torch.Generator().manual_seed(2))
     out = pipe(scenes, texts, latents=noise, num_trajectories=2, num_inference_steps=4, text_guidance_scale=1.0,
@@ -172,7 +161,7 @@ def test_guidance_one_equals_conditional_only(tok):
 
 
 def test_same_generator_is_deterministic_and_batch_equals_alone(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     a, b = frames(5), frames(6)
     args = dict(num_inference_steps=3, num_trajectories=2, generate_future_image=True, future_num_inference_steps=3,
                 output_type="pt")
@@ -190,7 +179,7 @@ def test_same_generator_is_deterministic_and_batch_equals_alone(tok):
 
 
 def test_output_types_and_shapes(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     scenes = [frames(1), frames(2)]
     common = dict(num_inference_steps=2, num_trajectories=3, generate_future_image=True, future_num_inference_steps=2)
     out = pipe(scenes, INSTRUCTIONS[1], output_type="np", generator=torch.Generator().manual_seed(0), **common)
@@ -213,7 +202,7 @@ def test_output_types_and_shapes(tok):
 def _constant_action_pipe(tok, raw_delta):
     """A pipeline whose action head outputs the constant velocity -normalise(raw_delta): from zero noise the
     Euler sum gives x0 = normalise(raw_delta) for every step, whatever the guidance."""
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     cfg = pipe.model.config
     with torch.no_grad():
         pipe.model.embed2act.weight.zero_()
@@ -242,7 +231,7 @@ def test_known_deltas_integrate_to_hand_computed_poses(tok):
 
 
 def test_best_of_n_records_choice_and_future_image_follows_it(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     scene, text = frames(2), INSTRUCTIONS[6]
     noise = torch.randn(1, 3, 8, 3, generator=torch.Generator().manual_seed(3))
     fnoise = torch.randn(1, 16, 4, 8, generator=torch.Generator().manual_seed(4))
@@ -267,7 +256,7 @@ def test_best_of_n_records_choice_and_future_image_follows_it(tok):
 
 
 def test_each_frame_and_prefix_computed_once(tok, monkeypatch):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     calls = {"vae": [], "vit": [], "cache": 0, "chunk": []}
     encode, vit_forward = pipe.vae.encode, pipe.model.vit_model.encoder.forward
     build, chunk = pipe.model.build_cache, pipe.model.forward_chunk
@@ -298,7 +287,7 @@ def test_each_frame_and_prefix_computed_once(tok, monkeypatch):
 
 
 def test_sampled_history_posterior_is_an_option(tok):
-    pipe = make_pipe(tok)
+    pipe = tiny_pipeline(tok)
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     mean = pipe(frames(1), INSTRUCTIONS[1], num_inference_steps=2, generator=g(), output_type="pt")
     mean2 = pipe(frames(1), INSTRUCTIONS[1], num_inference_steps=2, generator=g(), output_type="pt")

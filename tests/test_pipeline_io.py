@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from diffusers import DiffusionPipeline, FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, frames, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_model, tiny_pipeline, tiny_tokenizer, tiny_vae
 from PIL import Image
 
 from vega_hf.commands import cli
@@ -19,19 +19,10 @@ def tok():
     return tiny_tokenizer()
 
 
-def make_pipe(tok, seed=0, attn_implementation="eager", **overrides):
-    model = tiny_model(seed=seed, attn_implementation=attn_implementation, **overrides)
-    with torch.no_grad():
-        model.llm2vae.weight.normal_(0, 0.2, generator=torch.Generator().manual_seed(seed))
-    pipe = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tok)
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
-
-
 @pytest.fixture(scope="module")
 def pipe(tok):
     # sdpa: the attention a reloaded model gets by default (eager vs sdpa differ by float rounding).
-    return make_pipe(tok, attn_implementation="sdpa")
+    return tiny_pipeline(tok, attn_implementation="sdpa")
 
 
 def _plan(p, **kw):
@@ -119,7 +110,7 @@ def test_bad_input_raises_value_error_naming_it(pipe, kwargs, match):
 
 
 def test_bad_past_actions_with_interleaved_history(tok):
-    p = make_pipe(tok, history_actions="interleave")
+    p = tiny_pipeline(tok, history_actions="interleave")
     base = dict(images=frames(), instruction=INSTRUCTIONS[1], num_inference_steps=2)
     with pytest.raises(ValueError, match=r"past_actions: required"):
         p(**base)
@@ -141,7 +132,7 @@ def test_bad_components_and_world_model(tok):
                      FlowMatchEulerDiscreteScheduler(), tok)
     with pytest.raises(ValueError, match="tokenizer and config disagree"):
         VegaPipeline(tiny_model(im_start_token_id=9), tiny_vae(), FlowMatchEulerDiscreteScheduler(), tok)
-    no_wm = make_pipe(tok, world_model="none")
+    no_wm = tiny_pipeline(tok, world_model="none")
     with pytest.raises(ValueError, match="generate_future_image: this model has no world model"):
         no_wm(frames(), INSTRUCTIONS[1], num_inference_steps=2, generate_future_image=True)
 

@@ -4,20 +4,14 @@ step-end callback / interrupt conventions: what the callback sees, what it may r
 import pytest
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
-from helpers import INSTRUCTIONS, frames, tiny_model, tiny_tokenizer, tiny_vae
+from helpers import INSTRUCTIONS, frames, tiny_pipeline, tiny_tokenizer
 
-from vega_hf import VegaPipeline
 from vega_hf.pipelines.vega.scheduling import retrieve_timesteps
 
 
 @pytest.fixture(scope="module")
 def pipe():
-    model = tiny_model(seed=0)
-    with torch.no_grad():  # llm2vae is zero-initialised (BAGEL); give the image head a signal to test with
-        model.llm2vae.weight.normal_(0, 0.2, generator=torch.Generator().manual_seed(0))
-    p = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tiny_tokenizer())
-    p.set_progress_bar_config(disable=True)
-    return p
+    return tiny_pipeline(tiny_tokenizer())
 
 
 def paper_grid(n, shift):
