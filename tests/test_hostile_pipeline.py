@@ -90,7 +90,7 @@ def test_config_refuses_absurd_sizes(field, overrides):
 
 
 def test_config_size_limits_leave_the_7b_far_inside():
-    from vega_hf.models.vega.configuration_vega import SIZE_LIMITS
+    from vega_hf.models.vega.config_checks import SIZE_LIMITS
 
     cfg = VegaConfig.vega_7b()
     for name, limit in SIZE_LIMITS.items():

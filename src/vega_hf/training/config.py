@@ -33,12 +33,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
+
+from .config_types import coerce_field, shown
 
 PRESETS = ("tiny", "small", "vega_7b")
 DATA_SOURCES = ("sim", "instructscene", "disk")
@@ -269,13 +270,13 @@ class TrainConfig:
             if values is None:  # absent, or an empty `optim:` line
                 values = {}
             if not isinstance(values, dict):  # `optim: 0` or `optim: []` is no empty section either
-                raise ValueError(f"config section {name!r} must be a mapping, got {_shown(values)}")
+                raise ValueError(f"config section {name!r} must be a mapping, got {shown(values)}")
             types = {f.name: str(f.type) for f in dataclasses.fields(section_cls)}
             known = set(types)
             bad = sorted(f"{name}.{k}" for k in set(values) - known)
             if bad:
                 raise ValueError(f"unknown key(s) {bad}; {name} takes {sorted(known)}")
-            section = section_cls(**{k: _coerce(f"{name}.{k}", types[k], v) for k, v in values.items()})
+            section = section_cls(**{k: coerce_field(f"{name}.{k}", types[k], v) for k, v in values.items()})
             if hasattr(section, "validate"):
                 section.validate()
             sections[name] = section
@@ -285,80 +286,6 @@ class TrainConfig:
 # ------------------------------------------------------------------------------------------- type checks
 # Every section field is checked against its annotation before any validate() compares it, so a list where a
 # number belongs is a ValueError naming the field, not a TypeError from deep inside validate() or the loop.
-
-_TAKES = {"float": "a number", "int": "an integer", "bool": "true or false", "str": "a string", "dict": "a mapping"}
-_PLURAL = {"float": "numbers", "int": "integers", "str": "strings"}
-_KINDS = {bool: "a boolean", int: "an integer", float: "a number", str: "the string", list: "a list", tuple: "a list",
-          dict: "a mapping"}
-
-
-def _coerce(name: str, type_name: str, value):
-    """``value`` checked against the field annotation ``type_name`` (``"int | None"``, ``"tuple[str, ...]"``,
-    ...) and converted where YAML leaves a number as text (YAML 1.1 reads ``1e-3`` as a string). Anything else
-    raises ``ValueError("<section.key> must be <what it takes>, got <what it got>")``."""
-    base = type_name.replace(" | None", "")
-    nullable = base != type_name
-    if value is None and nullable:
-        return None
-    converted = _convert(name, base, value)
-    if converted is _WRONG:
-        quote = base == "str" and isinstance(value, bool)
-        hint = " (YAML reads yes/no/on/off as booleans: quote the word)" if quote else ""
-        raise ValueError(f"{name} must be {_takes(base)}{' or null' if nullable else ''}, got {_shown(value)}{hint}")
-    return converted
-
-
-_WRONG = object()  # _convert's answer for a value of the wrong type (None is a value: `ema.decay: null`)
-
-
-def _convert(name: str, base: str, value):
-    """``value`` as type ``base``, or ``_WRONG``; a tuple's bad element raises, naming ``name[i]``."""
-    if base.startswith("tuple["):
-        items = _tuple_items(base)
-        # A string is iterable too: `modules_to_save: act2embed` must not become a tuple of letters.
-        if not isinstance(value, (list, tuple)) or (items[-1] != "..." and len(value) != len(items)):
-            return _WRONG
-        types = [items[0]] * len(value) if items[-1] == "..." else items
-        return tuple(_coerce(f"{name}[{i}]", t, v) for i, (t, v) in enumerate(zip(types, value)))
-    if value is None or isinstance(value, bool) != (base == "bool"):  # bool is an int: `batch_size: true` is no 1
-        return _WRONG
-    if base in ("float", "int") and isinstance(value, str):
-        try:
-            value = float(value) if base == "float" else int(value)
-        except ValueError:
-            return _WRONG
-    if base == "float":
-        if not isinstance(value, (int, float)):
-            return _WRONG
-        try:
-            number = float(value)  # an int is a fine float ...
-        except OverflowError:  # ... unless it is an integer literal beyond any float
-            return _WRONG
-        return _WRONG if math.isnan(number) else number  # NaN passes every `lr <= 0` check
-    if base == "int":
-        return value if isinstance(value, int) else _WRONG  # 2.5 steps is no integer, nor 2.0 quietly
-    return value if isinstance(value, {"bool": bool, "str": str, "dict": dict}[base]) else _WRONG
-
-
-def _tuple_items(base: str) -> list[str]:
-    return [t.strip() for t in base[len("tuple["):-1].split(",")]
-
-
-def _takes(base: str) -> str:
-    """What a field of type ``base`` takes, in words."""
-    if not base.startswith("tuple["):
-        return _TAKES[base]
-    items = _tuple_items(base)
-    return f"a list of {_PLURAL[items[0]]}" if items[-1] == "..." else f"a list of {len(items)} {_PLURAL[items[0]]}"
-
-
-def _shown(value) -> str:
-    """``value`` with its YAML kind, shortened: ``a list [1, 2]``, ``the string 'ten'``, ``a boolean false``."""
-    if value is None:
-        return "null"
-    text = str(value).lower() if isinstance(value, bool) else repr(value)
-    text = text if len(text) <= 60 else text[:57] + "..."
-    return f"{_KINDS.get(type(value), type(value).__name__)} {text}"
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -391,7 +318,7 @@ def read_yaml(path, _seen: tuple = ()) -> dict:
     base = data.pop("base", None)
     if base is not None and not isinstance(base, str):
         raise ValueError(f"config {str(path)!r}: base must be a file name (a YAML next to this one), "
-                         f"got {_shown(base)}")
+                         f"got {shown(base)}")
     if base:
         data = deep_merge(read_yaml(path.parent / base, (*_seen, path)), data)
     return data

@@ -12,10 +12,11 @@ Presets: :meth:`VegaConfig.vega_7b` (the paper model, BAGEL-7B-MoT + 256-wide ac
 
 from __future__ import annotations
 
-import math
-import string
 
 from transformers import AutoConfig, PreTrainedConfig, SiglipVisionConfig
+
+from .config_checks import (check_choice, check_finite, check_positive, check_prob,
+                            check_template)
 
 # Expert names; the index in this tuple is the expert id stored per token in a packed sequence.
 EXPERT_NAMES = ("und", "gen", "act")
@@ -51,84 +52,6 @@ FUTURE_FRAME_TEMPLATE = " Then predict the front-view image of future step {step
 # NAVSIM navtrain statistics of the per-step deltas (dx m, dy m, dtheta rad per 0.5 s), architecture.md §6.
 ACTION_MEAN = (2.2210, 0.0126, 0.0106)
 ACTION_STD = (1.4761, 0.0655, 0.0563)
-
-
-# Upper bounds of the sizes, far above the 7B preset (its value in the comment): a config.json with
-# num_hidden_layers=10**9 fails here, naming the field, instead of hanging while the model is built.
-SIZE_LIMITS = {
-    "num_hidden_layers": 1024,  # 28
-    "num_attention_heads": 1024,  # 28
-    "num_key_value_heads": 1024,  # 4
-    "head_dim": 4096,  # 128
-    "vocab_size": 1 << 22,  # 152064
-    "max_position_embeddings": 1 << 22,  # 32768
-    "latent_channels": 1024,  # 16
-    "latent_patch_size": 64,  # 2
-    "max_latent_size": 4096,  # 64
-    "vae_downsample": 1024,  # 8
-    "timestep_frequencies": 1 << 16,  # 256
-    "action_dim": 64,  # 3
-    "action_horizon": 4096,  # 8
-    "max_action_positions": 4096,  # 32
-    "num_history_frames": 256,  # 4
-    "interleave_length": 256,  # 4
-    "max_instruction_tokens": 1 << 16,  # 256
-    **{f"{e}_config.hidden_size": 1 << 16 for e in ("und", "gen", "act")},  # 3584 / 3584 / 256
-    **{f"{e}_config.intermediate_size": 1 << 18 for e in ("und", "gen", "act")},  # 18944 / 18944 / 1024
-    "vision_config.hidden_size": 1 << 16,  # 1152
-    "vision_config.intermediate_size": 1 << 18,  # 4304
-    "vision_config.num_hidden_layers": 1024,  # 26
-    "vision_config.num_attention_heads": 1024,  # 16
-    "vision_config.image_size": 1 << 14,  # 980
-    "vision_config.patch_size": 1024,  # 14
-}
-
-
-def _check_choice(name: str, value, allowed) -> None:
-    if value not in allowed:
-        raise ValueError(f"VegaConfig.{name} must be one of {list(allowed)}, got {value!r}")
-
-
-def _check_positive(name: str, value) -> None:
-    """A positive integer, at most ``SIZE_LIMITS[name]`` when the field has a limit."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"VegaConfig.{name} must be a positive integer, got {value!r}")
-    limit = SIZE_LIMITS.get(name)
-    if limit is not None and value > limit:
-        raise ValueError(f"VegaConfig.{name} must be <= {limit} (a limit far above the 7B model's sizes), got {value}")
-
-
-def _check_finite(name: str, value, positive: bool = False) -> None:
-    """A finite real number (> 0 with ``positive``); ``name`` may index into a list field."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (positive and not value > 0):
-        raise ValueError(f"VegaConfig.{name} must be a finite number{' > 0' if positive else ''}, got {value!r}")
-
-
-def _check_template(name: str, template, field: str, required: bool) -> None:
-    """A ``str.format`` template whose only placeholder is ``{field}`` (required when ``required``): refused
-    at construction rather than silently dropping the field or failing at call time. Literal braces: ``{{ }}``."""
-    if not isinstance(template, str):
-        raise ValueError(f"VegaConfig.{name} must be a string, got {type(template).__name__}")
-    try:
-        template.encode("utf-8")
-        parts = list(string.Formatter().parse(template))
-    except (UnicodeEncodeError, ValueError) as err:
-        raise ValueError(f"VegaConfig.{name} is not a valid template ({err}); write literal braces as '{{{{' and "
-                         f"'}}}}'") from None
-    fields = [(f, conv, spec) for _, f, spec, conv in parts if f is not None]
-    bad = [f"{{{f}{'!' + conv if conv else ''}{':' + spec if spec else ''}}}" for f, conv, spec in fields
-           if (f, conv, spec) != (field, None, "")]
-    if bad or (required and not fields):
-        need = f"must contain {{{field}}} and no other placeholder" if required else \
-            f"may contain no placeholder but {{{field}}}"
-        raise ValueError(f"VegaConfig.{name} {need} (literal braces as '{{{{' and '}}}}'), got {template!r}"
-                         + (f" with {bad}" if bad else ""))
-
-
-def _check_prob(name: str, value) -> None:
-    if not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
-        raise ValueError(f"VegaConfig.{name} must be a probability in [0, 1], got {value!r}")
 
 
 class VegaExpertConfig(PreTrainedConfig):
@@ -266,29 +189,29 @@ class VegaConfig(PreTrainedConfig):
     # ------------------------------------------------------------------------------------------------ checks
     def validate_vega(self) -> None:
         """Raise ``ValueError`` naming the field and the allowed values for any invalid setting."""
-        _check_choice("planner_expert", self.planner_expert, PLANNER_EXPERTS)
-        _check_choice("world_model", self.world_model, WORLD_MODELS)
-        _check_choice("history_actions", self.history_actions, HISTORY_ACTIONS)
-        _check_choice("action_prior", self.action_prior, ACTION_PRIORS)
+        check_choice("planner_expert", self.planner_expert, PLANNER_EXPERTS)
+        check_choice("world_model", self.world_model, WORLD_MODELS)
+        check_choice("history_actions", self.history_actions, HISTORY_ACTIONS)
+        check_choice("action_prior", self.action_prior, ACTION_PRIORS)
         if self.action_prior == "constant_velocity" and self.history_actions != "interleave":
             raise ValueError("VegaConfig.action_prior='constant_velocity' offsets the plan from the last past "
                              "action, so it needs history_actions='interleave' (got "
                              f"{self.history_actions!r})")
-        _check_choice("loss_type", self.loss_type, LOSS_TYPES)
+        check_choice("loss_type", self.loss_type, LOSS_TYPES)
         for name in ("num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim", "vocab_size",
                      "max_position_embeddings", "latent_channels", "latent_patch_size", "max_latent_size",
                      "vae_downsample", "action_dim", "action_horizon", "max_action_positions", "num_history_frames",
                      "max_instruction_tokens", "timestep_frequencies"):
-            _check_positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         for expert in EXPERT_NAMES:
             sub = self.expert_config(expert)
-            _check_positive(f"{expert}_config.hidden_size", sub.hidden_size)
-            _check_positive(f"{expert}_config.intermediate_size", sub.intermediate_size)
+            check_positive(f"{expert}_config.hidden_size", sub.hidden_size)
+            check_positive(f"{expert}_config.intermediate_size", sub.intermediate_size)
         for name in ("hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads", "image_size",
                      "patch_size"):
-            _check_positive(f"vision_config.{name}", getattr(self.vision_config, name))
-        _check_template("prompt_template", self.prompt_template, "instruction", required=True)
-        _check_template("future_frame_template", self.future_frame_template, "step",
+            check_positive(f"vision_config.{name}", getattr(self.vision_config, name))
+        check_template("prompt_template", self.prompt_template, "instruction", required=True)
+        check_template("future_frame_template", self.future_frame_template, "step",
                         required=self.world_model == "random_frame")
         if self.num_attention_heads % self.num_key_value_heads:
             raise ValueError(f"VegaConfig.num_attention_heads ({self.num_attention_heads}) must be a multiple of "
@@ -298,22 +221,22 @@ class VegaConfig(PreTrainedConfig):
         if not isinstance(self.interleave_length, int) or self.interleave_length < 2:
             raise ValueError("VegaConfig.interleave_length (image-action pairs per training sequence) must be an "
                              f"integer >= 2, got {self.interleave_length!r}")
-        _check_positive("interleave_length", self.interleave_length)
+        check_positive("interleave_length", self.interleave_length)
         if self.action_horizon > self.max_action_positions:
             raise ValueError(f"VegaConfig.action_horizon ({self.action_horizon}) must be <= max_action_positions "
                              f"({self.max_action_positions})")
         knee = self.action_dx_knee
         if knee is not None:  # a length in m
-            _check_finite("action_dx_knee", knee, positive=True)
+            check_finite("action_dx_knee", knee, positive=True)
         # A NaN / inf / zero statistic turns every plan into NaN without an error: refused here.
         for name in ("action_mean", "action_std"):
             if len(getattr(self, name)) != self.action_dim:
                 raise ValueError(f"VegaConfig.{name} must have action_dim={self.action_dim} entries")
             for i, value in enumerate(getattr(self, name)):
-                _check_finite(f"{name}[{i}]", value, positive=name == "action_std")
+                check_finite(f"{name}[{i}]", value, positive=name == "action_std")
         for name in ("text_dropout_prob", "vision_dropout_prob", "action_dropout_prob"):
-            _check_prob(name, getattr(self, name))
-        _check_finite("image_timestep_shift", self.image_timestep_shift, positive=True)
+            check_prob(name, getattr(self, name))
+        check_finite("image_timestep_shift", self.image_timestep_shift, positive=True)
         # Action markers are text tokens living on the planner expert: their embedding is the first
         # `planner width` columns of the text-embedding row (the release's narrow-buffer convention).
         if self.planner_hidden_size > self.und_config.hidden_size:
@@ -333,7 +256,7 @@ class VegaConfig(PreTrainedConfig):
     # ------------------------------------------------------------------------------------- derived values
     def expert_config(self, name: str) -> VegaExpertConfig:
         """The sub-config of expert ``name`` (one of :data:`EXPERT_NAMES`)."""
-        _check_choice("expert name", name, EXPERT_NAMES)
+        check_choice("expert name", name, EXPERT_NAMES)
         return getattr(self, f"{name}_config")
 
     @property
