@@ -125,6 +125,22 @@ def test_past_actions_passed_when_the_model_interleaves_them(devkit):
     assert pipe.calls[0]["n"] is None  # no num_trajectories given: the pipeline folder's own setting applies
 
 
+def test_initialize_turns_the_pipelines_frame_cache_on(devkit):
+    class CachingPipe(FakePipe):
+        frame_cache = None
+
+        def enable_frame_cache(self, max_frames):
+            self.frame_cache = max_frames
+
+    pipe = CachingPipe()
+    devkit.module.VegaAgent(pipeline=pipe).initialize()
+    assert pipe.frame_cache == 8
+    off = CachingPipe()
+    devkit.module.VegaAgent(pipeline=off, frame_cache=0).initialize()
+    assert off.frame_cache is None
+    devkit.module.VegaAgent(pipeline=FakePipe()).initialize()  # a pipeline without a cache is left alone
+
+
 def test_bad_inputs(devkit):
     with pytest.raises(ValueError, match="pipeline_path"):
         devkit.module.VegaAgent()

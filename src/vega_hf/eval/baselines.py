@@ -68,10 +68,14 @@ class PipelinePlanner:
     generator=torch.Generator().manual_seed(seed + call index), **pipe_kwargs)`` and returns
     ``(out.trajectories, out.selected_index)`` (the latter when the pipeline reports one). A model trained
     with interleaved past actions also gets each example's past ego deltas (:func:`example_past_actions`).
+    A pipeline without a frame cache gets one (16 frames): examples of one scene come in a row and share history
+    frames, and the cache is exact (``VegaPipeline.enable_frame_cache``).
     """
 
     def __init__(self, pipe, seed: int = 0, **pipe_kwargs):
         self.pipe = pipe
+        if hasattr(pipe, "enable_frame_cache") and getattr(pipe, "frame_cache", None) is None:
+            pipe.enable_frame_cache(max_frames=16)
         self.seed = int(seed)
         self.pipe_kwargs = pipe_kwargs
         self._calls = 0

@@ -142,12 +142,15 @@ class VegaAgent(AbstractAgent):
         seed: generator seed (the same scene gets the same plan).
         pipeline_kwargs: passed to every pipeline call (e.g. guidance scales, num_inference_steps).
         pipeline: an already built pipeline (tests, notebooks); skips loading ``pipeline_path``.
+        frame_cache: frames whose VAE latents / ViT pixels the pipeline keeps (``enable_frame_cache``): the devkit
+            plans a log's scenes in order and consecutive scenes share 3 of 4 history frames; exact (plans are
+            bit-identical), 0 turns it off. Applied in :meth:`initialize` to a pipeline that has no cache yet.
     """
 
     def __init__(self, pipeline_path: str | None = None, trajectory_sampling=None, requires_scene: bool = False,
                  annotations: str | None = None, instruction_source: str = "vlm", num_trajectories: int | None = None,
                  device: str | None = None, torch_dtype: str = "bfloat16", seed: int = 0,
-                 pipeline_kwargs: dict | None = None, pipeline=None):
+                 pipeline_kwargs: dict | None = None, pipeline=None, frame_cache: int = 8):
         if not HAVE_NAVSIM:
             raise ImportError(NAVSIM_MISSING)
         if pipeline_path is None and pipeline is None:
@@ -171,6 +174,7 @@ class VegaAgent(AbstractAgent):
         self.seed = int(seed)
         self.pipeline_kwargs = dict(pipeline_kwargs or {})
         self._pipe = pipeline
+        self.frame_cache = int(frame_cache)
         self._instructions: dict[str, str] | None = None
         if annotations is not None and not requires_scene:
             logger.warning("VegaAgent: annotations are looked up by scene token, which the devkit only passes with "
@@ -200,6 +204,8 @@ class VegaAgent(AbstractAgent):
             dtype = getattr(torch, self.torch_dtype)
             self._pipe = VegaPipeline.from_pretrained(self.pipeline_path, dtype=dtype).to(device)
             self._pipe.set_progress_bar_config(disable=True)  # one bar per scene would flood the devkit's log
+        if self.frame_cache > 0 and hasattr(self._pipe, "enable_frame_cache") and self._pipe.frame_cache is None:
+            self._pipe.enable_frame_cache(max_frames=self.frame_cache)  # a log's scenes come in order
         self._load_instructions()
 
     def _load_instructions(self) -> dict[str, str]:

@@ -15,6 +15,7 @@ device: null                 # null: cuda if available
 torch_dtype: bfloat16
 seed: 0
 pipeline_kwargs: {}
+frame_cache: 8                # frames whose VAE features are reused along a log (exact); 0: off
 
 trajectory_sampling:
   _target_: nuplan.planning.simulation.trajectory.trajectory_sampling.TrajectorySampling

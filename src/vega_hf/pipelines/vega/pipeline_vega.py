@@ -43,6 +43,7 @@ from ...models.vega.packing import pack
 from ...models.vega.sequence import clean_action_block, noisy_action_block, noisy_image_block
 from ...models.vega.tokenization import check_tokenizer
 from .folder import FolderFormatMixin
+from .frame_cache import FrameCacheMixin, encode_history_cached
 from .guidance import choose_plans, guide_actions, guide_image
 from .input_checks import (PAPER_SAMPLING, check_call_settings, check_callback, check_callback_output,
                            check_future_settings, check_generator, check_noise, check_plan_output, check_request,
@@ -70,7 +71,7 @@ EXAMPLE_DOC_STRING = """
 """
 
 
-class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
+class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
     """Plan a driving trajectory (and optionally imagine the future front image) from 4 front-camera frames
     and an instruction. See the module docstring for the algorithm and :meth:`__call__` for the arguments."""
 
@@ -117,12 +118,15 @@ class VegaPipeline(FolderFormatMixin, DiffusionPipeline):
 
         Args:
             frames: B lists of K frames (checked by :func:`~vega_hf.pipelines.vega.input_checks.check_request`).
-            sample: sample the VAE posterior (as the release does) instead of taking its mean.
+            sample: sample the VAE posterior (as the release does) instead of taking its mean; bypasses the
+                frame cache (:meth:`enable_frame_cache`), which otherwise resizes / encodes only unseen frames.
         Returns:
             latents (B, K, C, h, w) model latents ``scale * (z - shift)`` and ViT pixels (B, K, 3, H, W) in
             [-1, 1], float32 on the CPU (where sequences are packed).
         """
         config, vae = self.model.config, self.vae
+        if self.frame_cache is not None and not sample:  # only the posterior mean is a function of the frame
+            return encode_history_cached(self.frame_cache, config, vae, frames)
         vae_px, vit_px = (torch.stack(x) for x in zip(*[preprocess_frames(f, config) for f in frames]))
         b, k = vae_px.shape[:2]
         if sample and isinstance(generator, (list, tuple)):  # one generator per scene

@@ -1,0 +1,162 @@
+"""The frame-feature cache (pipelines/vega/frame_cache.py): exact (bit-identical plans), one VAE encode per new
+frame along a sliding window, bounded, keyed by content / caller id / model, bypassed when sampling latents."""
+
+import numpy as np
+import pytest
+import torch
+from helpers import frames, tiny_pipeline, tiny_tokenizer, tiny_vae
+
+from vega_hf.models.vega.image_processing import preprocess_frames, vae_encode
+from vega_hf.pipelines.vega.frame_cache import FrameFeatureCache, frame_digest
+
+KW = dict(num_inference_steps=3, num_trajectories=2)
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return tiny_tokenizer()
+
+
+@pytest.fixture
+def pipe(tok):
+    return tiny_pipeline(tok)
+
+
+def count_encodes(monkeypatch, pipe):
+    """Wrap ``pipe.vae.encode``: returns the list of (batch size, distinct frames) of every call."""
+    calls, encode = [], pipe.vae.encode
+
+    def wrapper(x, *args, **kwargs):
+        calls.append((x.shape[0], torch.unique(x.flatten(1), dim=0).shape[0]))
+        return encode(x, *args, **kwargs)
+
+    monkeypatch.setattr(pipe.vae, "encode", wrapper)
+    return calls
+
+
+def window(seq, start, k=4):
+    return seq[start:start + k]
+
+
+def plan(pipe, scene, seed=0, **kw):
+    return pipe([scene], "Turn left.", generator=torch.Generator().manual_seed(seed), **KW, **kw)
+
+
+def test_batch_sizes_two_and_up_encode_a_frame_to_the_same_bits(pipe):
+    """The finding the cache is built on: on CPU a frame encoded alone differs (a different conv backend) from
+    the same frame in a batch, while batches of 2, 4 and 8 agree; the cache pads a lone miss to 2."""
+    px, _ = preprocess_frames(frames(0, 8), pipe.model.config)
+    with torch.no_grad():
+        ref = vae_encode(pipe.vae, px)
+        assert torch.equal(vae_encode(pipe.vae, px[:4]), ref[:4])
+        assert torch.equal(vae_encode(pipe.vae, px[:1].repeat(2, 1, 1, 1))[:1], ref[:1])
+        alone = vae_encode(pipe.vae, px[:1])
+    assert torch.allclose(alone, ref[:1], atol=1e-5)  # not asserted bit-equal: backend-dependent
+
+
+def test_sliding_window_is_bit_identical_and_encodes_one_new_frame_per_call(pipe, monkeypatch):
+    seq = frames(3, 6)
+    off = [plan(pipe, window(seq, i), seed=i) for i in range(3)]
+    cache = pipe.enable_frame_cache(max_frames=16)
+    calls = count_encodes(monkeypatch, pipe)
+    on = [plan(pipe, window(seq, i), seed=i) for i in range(3)]
+    for a, b in zip(off, on):
+        assert np.array_equal(a.trajectories, b.trajectories) and np.array_equal(a.actions, b.actions)
+        assert np.array_equal(a.selected_index, b.selected_index)
+    # Call 1 encodes its 4 frames in one batch; calls 2 and 3 one new frame each (padded to a batch of 2).
+    assert calls == [(4, 4), (2, 1), (2, 1)]
+    assert (cache.hits, cache.misses, len(cache)) == (6, 6, 6)
+
+
+def test_encode_history_matches_uncached_with_batches_and_repeats(pipe):
+    seq = frames(4, 6)
+    scenes = [window(seq, 0), window(seq, 2), [seq[5]] * 4]  # shared and repeated frames across scenes
+    ref = pipe.encode_history(scenes)
+    pipe.enable_frame_cache(max_frames=16)
+    pipe.encode_history([window(seq, 1)])  # warm part of it
+    got = pipe.encode_history(scenes)
+    assert all(torch.equal(r, g) for r, g in zip(ref, got))
+    assert got[0].dtype == torch.float32 and got[0].device.type == "cpu"
+
+
+def test_bound_evicts_the_least_recently_used(pipe, monkeypatch):
+    seq = frames(5, 8)
+    cache = pipe.enable_frame_cache(max_frames=4)
+    pipe.encode_history([window(seq, 0)])
+    pipe.encode_history([window(seq, 4)])  # 4 more distinct frames: the first 4 are gone
+    assert len(cache) == 4
+    calls = count_encodes(monkeypatch, pipe)
+    pipe.encode_history([window(seq, 4)])
+    assert calls == []  # all hits
+    pipe.encode_history([window(seq, 0)])
+    assert calls == [(4, 4)]  # evicted: encoded again
+
+
+def test_one_changed_pixel_is_a_miss(pipe, monkeypatch):
+    seq = frames(6, 4)
+    cache = pipe.enable_frame_cache()
+    pipe.encode_history([seq])
+    changed = [f.clone() for f in seq]
+    changed[2][0, 10, 10] += 1e-3
+    calls = count_encodes(monkeypatch, pipe)
+    lat, pix = pipe.encode_history([changed])
+    assert calls == [(2, 1)] and cache.misses == 5
+    pipe.disable_frame_cache()
+    ref = pipe.encode_history([changed])
+    assert torch.equal(lat, ref[0]) and torch.equal(pix, ref[1])
+
+
+def test_digest_keys_content_and_format():
+    from PIL import Image
+
+    arr = np.zeros((36, 64, 3), np.uint8)
+    same, other = arr.copy(), arr.copy()
+    other[0, 0, 0] = 1
+    assert frame_digest(arr) == frame_digest(same) != frame_digest(other)
+    assert frame_digest(Image.fromarray(arr)) == frame_digest(Image.fromarray(same))
+    assert frame_digest(torch.zeros(3, 4, 4)) != frame_digest(torch.zeros(3, 4, 4, dtype=torch.float64))
+    assert frame_digest(torch.zeros(3, 4, 4)) != frame_digest(torch.zeros(3, 2, 8))
+
+
+def test_caller_ids_are_used(pipe, monkeypatch):
+    seq = frames(7, 5)
+    ids = {id(f): f"t{i}" for i, f in enumerate(seq)}
+    cache = pipe.enable_frame_cache(key=lambda f: ids.get(id(f)))
+    pipe.encode_history([window(seq, 0)])
+    assert {k[1] for k in cache._entries} == {("id", f"t{i}") for i in range(4)}
+    calls = count_encodes(monkeypatch, pipe)
+    impostor = torch.zeros_like(seq[0])
+    ids[id(impostor)] = "t0"  # the caller says it is frame t0: its id wins over its content
+    lat, _ = pipe.encode_history([[impostor, *seq[1:4]]])
+    assert calls == [] and torch.equal(lat[0, 0], cache._entries[next(iter(cache._entries))][0])
+
+
+def test_cache_is_keyed_on_the_model(pipe, tok, monkeypatch):
+    seq = frames(8, 4)
+    cache = pipe.enable_frame_cache()
+    pipe.encode_history([seq])
+    other = tiny_pipeline(tok)
+    other.vae = tiny_vae(seed=1)  # another VAE, same sizes
+    other.frame_cache = cache  # shared on purpose: must not serve the first VAE's latents
+    calls = count_encodes(monkeypatch, other)
+    lat, _ = other.encode_history([seq])
+    assert calls == [(4, 4)] and len(cache) == 8
+    other.disable_frame_cache()
+    assert torch.equal(lat, other.encode_history([seq])[0])
+
+
+def test_sampled_history_latents_bypass_the_cache(pipe, monkeypatch):
+    seq = frames(9, 4)
+    cache = pipe.enable_frame_cache()
+    plan(pipe, seq)
+    calls = count_encodes(monkeypatch, pipe)
+    a = plan(pipe, seq, seed=1, sample_history_latents=True)
+    assert calls == [(4, 4)] and (cache.hits, cache.misses) == (0, 4)
+    pipe.disable_frame_cache()
+    b = plan(pipe, seq, seed=1, sample_history_latents=True)
+    assert np.array_equal(a.trajectories, b.trajectories)
+
+
+def test_bad_bound():
+    with pytest.raises(ValueError, match="max_frames"):
+        FrameFeatureCache(0)
