@@ -379,7 +379,7 @@ def test_an_ordinary_call_still_plans(pipe):
 
 
 def test_guided_velocity_overflow_is_named_apart_from_bad_weights():
-    from vega_hf.pipelines.vega.input_checks import check_velocity_output
+    from vega_hf.pipelines.vega.output_checks import check_velocity_output
 
     raw = torch.ones(1, 3, 1, 8, 3)
     with pytest.raises(ValueError, match="guided action velocities are not finite at step 2; lower the guidance"):

@@ -45,9 +45,9 @@ from ...models.vega.tokenization import check_tokenizer
 from .folder import FolderFormatMixin
 from .frame_cache import FrameCacheMixin, encode_history_cached
 from .guidance import choose_plans, guide_actions, guide_image
-from .input_checks import (PAPER_SAMPLING, check_call_settings, check_callback, check_callback_output,
-                           check_future_settings, check_generator, check_noise, check_plan_output, check_request,
-                           check_sampling, check_velocity_output)
+from .input_checks import (PAPER_SAMPLING, check_call_settings, check_future_settings, check_generator, check_noise,
+                           check_request, check_sampling)
+from .output_checks import check_callback, check_callback_output, check_plan_output, check_velocity_output
 from .pipeline_output import VegaPipelineOutput
 from .prefix_cache import CachedEvaluator, build_prefix, scene_sequences
 from .scheduling import retrieve_timesteps
