@@ -33,12 +33,7 @@ from transformers.utils import ModelOutput
 
 from .attention import ExpertRouting, GroupedMask, VegaDecoderLayer
 from .configuration_vega import EXPERT_NAMES, VegaConfig
-from .embeddings import (
-    VegaConnector,
-    VegaPositionTable,
-    VegaTimestepEmbedder,
-    encode_vit_patches,
-)
+from .embeddings import VegaConnector, VegaPositionTable, VegaTimestepEmbedder, encode_vit_patches
 from .kv_cache import VegaKVCache
 from .packing import PackedSequence
 

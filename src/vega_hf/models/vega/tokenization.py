@@ -4,10 +4,10 @@ The prompt and marker ids follow architecture.md §5. :func:`offline_tokenizer` 
 (tests, benchmarks, ``vega-hf plan --random-tiny``).
 
 Nothing is downloaded: a real byte-level BPE (``tokenizers``, with Qwen2's normaliser / pre-tokeniser and the
-ByteLevel decoder, see :func:`vega_hf.models.vega.tokenization.train_tokenizer`) is trained in well under a second on
-the prompt template filled with a few driving instructions, and wrapped as a transformers
-``PreTrainedTokenizerFast``. The special tokens of architecture.md §5 get ids 0..6, the layout of
-``VegaConfig.tiny()`` / ``VegaConfig.small()``. The 7B model uses the real Qwen2.5 tokenizer instead.
+ByteLevel decoder, see :func:`train_tokenizer`) is trained in well under a second on the prompt template filled
+with a few driving instructions, and wrapped as a transformers ``PreTrainedTokenizerFast``. The special tokens
+of architecture.md §5 get ids 0..6, the layout of ``VegaConfig.tiny()`` / ``VegaConfig.small()``. The 7B
+model uses the real Qwen2.5 tokenizer instead.
 """
 
 from __future__ import annotations
@@ -15,12 +15,7 @@ from __future__ import annotations
 import re
 import string
 
-from .configuration_vega import (
-    DEFAULT_INSTRUCTION,
-    PROMPT_TEMPLATE,
-    SPECIAL_TOKENS,
-    VegaConfig,
-)
+from .configuration_vega import DEFAULT_INSTRUCTION, PROMPT_TEMPLATE, SPECIAL_TOKENS, VegaConfig
 
 # Qwen2's pre-tokenizer split pattern (numbers one digit at a time, contractions, words, punctuation runs).
 _QWEN2_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|"
@@ -187,15 +182,7 @@ def train_tokenizer(texts, vocab_size: int = 320):
     The special tokens of :data:`SPECIAL_TOKENS` get ids 0..6 in that order, the layout of
     ``VegaConfig.tiny()`` / ``VegaConfig.small()``. Returns a ``transformers.PreTrainedTokenizerFast``.
     """
-    from tokenizers import (
-        Regex,
-        Tokenizer,
-        decoders,
-        models,
-        normalizers,
-        pre_tokenizers,
-        trainers,
-    )
+    from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
     specials = list(SPECIAL_TOKENS.values())

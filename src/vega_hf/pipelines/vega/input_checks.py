@@ -7,8 +7,8 @@ T = ``action_horizon`` steps, A = ``action_dim``.
 Bounds (what a call refuses besides wrong types and shapes): grid points in [2, :data:`MAX_INFERENCE_STEPS`],
 shifts in [:data:`MIN_SHIFT`, :data:`MAX_SHIFT`], guidance scales in [1, :data:`MAX_GUIDANCE_SCALE`], past
 actions within :data:`PAST_ACTION_LIMITS` per 0.5 s step, instructions that are not valid UTF-8, tensors on the
-meta device. Numpy integer / float scalars count as Python ints / floats. The ``check_*_output`` functions at
-the end guard the results: a non-finite velocity, callback tensor or plan raises instead of being returned.
+meta device. Numpy integer / float scalars count as Python ints / floats. What the loops produce is checked in
+:mod:`.output_checks` (a non-finite velocity, callback tensor or plan raises instead of being returned).
 """
 
 from __future__ import annotations
