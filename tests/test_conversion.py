@@ -260,6 +260,10 @@ def test_index_sharded_release_and_cli(tmp_path, capsys):
     rc = main(["convert", "bagel", "--src", str(write_release(tmp_path / "b")), "--out", str(tmp_path / "out_b"),
                "--act-hidden-size", "16", "--act-intermediate-size", "32", "--dtype", "bf16"])
     assert rc == 0 and VegaModel.from_pretrained(tmp_path / "out_b" / "model").dtype == torch.bfloat16
+    for folder in ("out", "out_b"):  # both commands write the release's conventions (issue 16)
+        written = json.loads((tmp_path / folder / "model" / "config.json").read_text())
+        assert (written["action_marker_expert"], written["image_resample"], written["vit_input"],
+                written["prompt_trailing_space"]) == ("und", "pil_bicubic", "vae_image", True), folder
 
 
 def test_model_tensors_are_not_all_equal_sizes():
@@ -304,3 +308,25 @@ def test_a_table_with_other_conventions_is_kept_but_warned_about(tmp_path, caplo
     assert result.table_deviation["latent_pos_embed.pos_embed"] > 0.5
     assert "latent_pos_embed.pos_embed differs from VegaModel's sin-cos table" in caplog.text
     assert torch.equal(_written(tmp_path / "out" / "model")["latent_pos_embed.pos_embed"], table)
+
+
+def test_converted_config_states_the_release_conventions(converted):
+    """Issue 16: both converters write the authors' inference conventions into config.json explicitly (not by
+    relying on VegaConfig's defaults), and a loaded folder keeps them."""
+    layout, src, out, result = converted
+    written = json.loads((out / "model" / "config.json").read_text())
+    want = {"action_marker_expert": "und", "image_resample": "pil_bicubic", "vit_input": "vae_image",
+            "prompt_trailing_space": True, "vega_hf_convention_version": 2}
+    assert {k: written.get(k) for k in want} == want, layout
+    cfg = VegaModel.from_pretrained(out / "model").config
+    assert {k: getattr(cfg, k) for k in want} == want
+    assert written["default_instruction"] == "Drive smoothly and safely according to the observations. "
+
+
+def test_convention_fields_can_be_overridden_and_are_checked(tmp_path):
+    src = write_release(tmp_path / "rel", layout="vega")
+    convert_vega(src, tmp_path / "out", overrides={**SMALL_IMAGES, "prompt_trailing_space": False})
+    assert json.loads((tmp_path / "out" / "model" / "config.json").read_text())["prompt_trailing_space"] is False
+    with pytest.raises(ValueError, match="image_resample"):
+        convert_vega(src, tmp_path / "out2", overrides={**SMALL_IMAGES, "image_resample": "lanczos"})
+    assert not (tmp_path / "out2").exists()

@@ -154,6 +154,9 @@ def test_release_json_builds_the_7b_preset(target):
             mine[key] = {k: v for k, v in mine[key].items() if k in ("hidden_size", "intermediate_size",
                          "num_hidden_layers", "num_attention_heads", "image_size", "patch_size", "hidden_act")}
             want[key] = {k: v for k, v in want[key].items() if k in mine[key]}
+        # The one field a conversion sets apart from the preset: the release's default instruction, which ends
+        # with a space (issue 16; conversion.release.RELEASE_CONVENTIONS).
+        assert mine.pop("default_instruction") == want.pop("default_instruction") + " "
         assert mine == want
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -48,3 +49,64 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
     # (0.83; these scenes' intents are mostly lane changes and stops, the hardest), mean PDMS 0.97. With the
     # paper's settings (one plan, guidance 4) it was 23 of 24 and 0.92.
     assert len(rows) == 24 and follows >= 0.8 and pdms >= 0.85, (follows, pdms, rows)
+
+
+# ------------------------------------------------------------------------------------------ bit-identical plans
+# tests/fixtures/embedded_plans_v0_1.json was recorded with vega-hf 0.1 (before issue 16 made the release's
+# conventions the defaults; git 909dd65) by `PYTHONPATH=src python tests/test_embedded_model.py`
+# (record_embedded_plans), one torch thread. The embedded folder's config records the 0.1 conventions (markers
+# on act, antialiased float resize, ViT from the full frame, stripped prompt), so it must plan bit-identically.
+FIXTURE = Path(__file__).parent / "fixtures" / "embedded_plans_v0_1.json"
+CALL = {"scene_seed_offset": 40, "instructions": 2, "steps": 6, "num_trajectories": 2, "seed": 0,
+        "future_steps": 3}
+
+
+def embedded_call(pipe) -> dict:
+    """The exact recorded call: one held-out sim scene, 2 instructions, 6 action steps, 2 plans each, seed 0;
+    then a 3-step future image (latents) with only the cond context (future guidance scales 1)."""
+    import torch
+
+    from vega_hf.eval.baselines import pipeline_past_actions
+    from vega_hf.sim.dataset import TEST_SEED_START
+
+    scene = demo.pick_scenes(1, TEST_SEED_START + CALL["scene_seed_offset"])[0]
+    requests = demo.scene_requests(scene, CALL["instructions"])
+    history = list(requests[0]["history_images"])
+    kwargs = dict(images=[history] * len(requests), instruction=[r["instruction"] for r in requests],
+                  num_inference_steps=CALL["steps"], num_trajectories=CALL["num_trajectories"],
+                  past_actions=pipeline_past_actions(pipe, requests), select=None)
+    out = pipe(**kwargs, generator=torch.Generator().manual_seed(CALL["seed"]), output_type="np")
+    img = pipe(**kwargs, generator=torch.Generator().manual_seed(CALL["seed"]), output_type="latent",
+               generate_future_image=True, future_num_inference_steps=CALL["future_steps"],
+               future_text_guidance_scale=1.0, future_image_guidance_scale=1.0, future_action_guidance_scale=1.0)
+    return {"call": CALL, "instructions": kwargs["instruction"],
+            "actions": np.asarray(out.actions, dtype=np.float64).tolist(),
+            "trajectories": np.asarray(out.trajectories, dtype=np.float64).tolist(),
+            "future_image_latents": img.future_images.double().numpy().tolist()}
+
+
+def test_embedded_pipeline_plans_bit_identically_to_v0_1():
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
+
+    pipe = VegaPipeline.from_pretrained(str(ASSET))
+    pipe.set_progress_bar_config(disable=True)
+    assert pipe.model.config.action_marker_expert == "act"  # the 0.1 conventions, recorded in its config
+    got, want = embedded_call(pipe), json.loads(FIXTURE.read_text())
+    assert got["instructions"] == want["instructions"]
+    for key in ("actions", "trajectories", "future_image_latents"):
+        assert np.array_equal(np.asarray(got[key]), np.asarray(want[key])), key  # bit-identical, not close
+
+
+def record_embedded_plans() -> None:
+    import torch
+
+    from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
+
+    torch.set_num_threads(1)
+    pipe = VegaPipeline.from_pretrained(str(ASSET))
+    pipe.set_progress_bar_config(disable=True)
+    FIXTURE.write_text(json.dumps(embedded_call(pipe)) + "\n")
+
+
+if __name__ == "__main__":
+    record_embedded_plans()

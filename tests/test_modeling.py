@@ -256,6 +256,35 @@ def test_flow_matching_targets_and_generator(tok):
     assert torch.all(out.image_prediction == 0)  # llm2vae is zero-initialised
 
 
+def test_injected_noise_gives_the_hand_computed_training_loss(tok):
+    """forward(noise=...) (for comparing with the release's training loss): x_t = (1 - t) x0 + t eps at the noisy
+    tokens only, the velocity target eps - x0, loss = mean over tokens of the channel mean, action + image."""
+    config = tiny_config()
+    model = tiny_model()
+    with torch.no_grad():
+        model.llm2vae.weight.normal_(0, 0.2, generator=torch.Generator().manual_seed(0))
+    packed = training_batch(config, tok, num_samples=1, condition_dropout=False)
+    g = torch.Generator().manual_seed(3)
+    n_act, n_vae = int(packed.action_noisy.sum()), int(packed.vae_noisy.sum())
+    noise = {"action_t": torch.tensor([0.3]), "action_eps": torch.randn(n_act, 3, generator=g),
+             "image_t": torch.tensor([0.8]), "image_eps": torch.randn(n_vae, 64, generator=g)}
+    with torch.no_grad():
+        out = model(packed, noise=noise)
+        acts, vaes = packed.action_tokens.clone(), packed.vae_tokens.clone()
+        a0, v0 = acts[packed.action_noisy], vaes[packed.vae_noisy]
+        acts[packed.action_noisy] = 0.7 * a0 + 0.3 * noise["action_eps"]
+        vaes[packed.vae_noisy] = 0.2 * v0 + 0.8 * noise["image_eps"]
+        noised = packed.replace(action_tokens=acts, vae_tokens=vaes,
+                                action_timesteps=packed.action_noisy * 0.3, vae_timesteps=packed.vae_noisy * 0.8)
+        act_pred, img_pred = model.predictions(model.forward_packed(noised), noised)
+    act_loss = ((act_pred - (noise["action_eps"] - a0)) ** 2).mean()
+    img_loss = ((img_pred - (noise["image_eps"] - v0)) ** 2).mean()
+    torch.testing.assert_close(out.loss, act_loss + img_loss, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out.action_loss, act_loss, atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="action_eps"):
+        model(packed, noise={**noise, "action_eps": noise["action_eps"][:-1]})
+
+
 def test_embedding_conventions_hand_computed():
     t = torch.tensor([0.5])
     f = math.exp(-math.log(10000) / 2)
@@ -289,6 +318,9 @@ def test_act_expert_init_and_marker_routing():
     assert torch.all(model.llm2vae.weight == 0)
     cfg = copy.deepcopy(model.config)
     assert cfg.planner_hidden_size == 16
+    # Issue 16: the action markers are und text tokens (full width), as in the release; the 0.1 routing put them
+    # on act (first 16 columns of their embedding row). Packing tests: tests/test_release_conventions.py.
+    assert cfg.action_marker_expert == "und"
 
 
 @pytest.mark.slow

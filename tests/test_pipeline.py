@@ -103,23 +103,31 @@ def test_denoising_steps_reuse_one_sequence_layout(tok, monkeypatch):
 
 
 def reference_future(pipe, scene, text, plan, noise, steps, shift, scales):
-    """From-scratch future image: contexts cond / no-text / no-image with the clean plan, and no-action (the
-    plan dropped, its RoPE id kept), every token recomputed at every step."""
+    """From-scratch future image as the release's inference_image: contexts cond / no-text / no-image with the
+    clean plan, and no-action = the prefix before the plan (noisy image at RoPE id r: issue 16 fixed the 0.1
+    code, which packed a dropped plan block and put the image at r + 1); every token recomputed each step;
+    nesting of cfg_renorm_type="text_channel" (text renormed per token vs v_cond, then action, then image;
+    0.1 nested text, image, action with a global renorm)."""
     cfg, model = pipe.model.config, pipe.model
     lat, pix = pipe.encode_history([scene])
     kw = dict(history_latents=lat[0], history_pixels=pix[0], instruction=text)
     ctxs = [build_context(cfg, pipe.tokenizer, **kw) + [clean_action_block(cfg, plan)],
             build_context(cfg, pipe.tokenizer, **kw, drop_text=True) + [clean_action_block(cfg, plan)],
             build_context(cfg, pipe.tokenizer, **kw, drop_vision=True) + [clean_action_block(cfg, plan)],
-            build_context(cfg, pipe.tokenizer, **kw) + [clean_action_block(cfg, plan, dropped=True)]]
+            build_context(cfg, pipe.tokenizer, **kw)]
     ts, x = grid(steps, shift), noise.clone()
     for i in range(steps - 1):
         packed = pack([c + [noisy_image_block(cfg, x, ts[i])] for c in ctxs], cfg)
+        r = int(pack([ctxs[3]], cfg).next_position[0])  # the cond prefix's next RoPE id
+        ids = [b.position for b in packed.blocks if b.noisy]
+        assert ids[0] == ids[2] == r + 1 and ids[3] == r  # cond / no-image after the plan; no-action at r
         _, img = model.predictions(model.forward_packed(packed), packed)
         v = img.reshape(4, -1, img.shape[-1])
-        s_t, s_i, s_a = scales
-        g = v[3] + s_a * (v[2] + s_i * (v[1] + s_t * (v[0] - v[1]) - v[2]) - v[3])
-        g = renorm(g[None], v[0][None], (1, 2))[0]
+        s_t, s_a, s_i = scales[0], scales[2], scales[1]
+        v_text = v[1] + s_t * (v[0] - v[1])
+        v_text = v_text * (v[0].norm(dim=-1, keepdim=True) / (v_text.norm(dim=-1, keepdim=True) + 1e-8)).clamp(0, 1)
+        v_act = v[3] + s_a * (v_text - v[3])
+        g = v[2] + s_i * (v_act - v[2])
         tokens, hw = patchify(x, cfg.latent_patch_size)
         x = unpatchify(tokens - g * (ts[i] - ts[i + 1]), hw, cfg.latent_patch_size, cfg.latent_channels)
     return x

@@ -42,12 +42,15 @@ WORKED_MASK = """
 11111111111000011111111
 11111111111000011111111
 """
-WORKED_EXPERTS = [0, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 2, 2, 2, 2, 2, 2, 2, 2, 0, 1, 1, 0]
+# Issue 16: the action markers are text tokens on und (the release); vega-hf 0.1 put them on act (2), which
+# was wrong for release checkpoints and is now only the action_marker_expert="act" convention (below).
+WORKED_EXPERTS = [0, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2, 2, 0, 0, 2, 2, 0, 0, 1, 1, 0]
+LEGACY_WORKED_EXPERTS = [0, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 2, 2, 2, 2, 2, 2, 2, 2, 0, 1, 1, 0]
 WORKED_ROPE = [0, 0, 0, 0, 1, 1, 1, 1, 2, 3, 4, 5, 5, 5, 5, 5, 5, 5, 5, 6, 6, 6, 6]
 
 
-def _worked_example():
-    config = tiny_config(action_horizon=2)
+def _worked_example(**overrides):
+    config = tiny_config(action_horizon=2, **overrides)
     latent = torch.randn(16, 2, 4)  # 1 x 2 latent tokens
     pixels = torch.rand(3, 14, 28) * 2 - 1  # 1 x 2 ViT patches
     blocks = [Block("vae", latent), Block("vit", pixels), Block("text", [config.im_start_token_id, 100,
@@ -76,6 +79,12 @@ def test_worked_example_matches_hand_written_matrices():
     assert packed.vae_position_ids.tolist() == [0, 1, 0, 1]
     assert packed.action_position_ids.tolist() == [0, 1, 0, 1]
     assert packed.next_position.tolist() == [6]  # the noisy image does not advance the counter
+
+
+def test_worked_example_with_the_legacy_marker_routing():
+    config, packed = _worked_example(action_marker_expert="act")
+    assert packed.expert_ids.tolist() == LEGACY_WORKED_EXPERTS
+    assert packed.position_ids.tolist() == WORKED_ROPE and torch.equal(packed.attention_mask, _parse(WORKED_MASK))
 
 
 def _rope_of(packed, name):

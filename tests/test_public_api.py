@@ -14,6 +14,7 @@ from helpers import tiny_model, tiny_tokenizer, tiny_vae
 
 import vega_hf
 from vega_hf import VegaModel, VegaPipeline
+from vega_hf.models.vega.configuration_vega import LEGACY_CONVENTIONS
 
 LEGACY = Path(__file__).parent / "fixtures" / "legacy_folder"
 
@@ -46,13 +47,22 @@ def _plan(pipe, record):
 
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory):
-    """(new-format folder, the same weights in the 0.1 format)."""
+    """(new-format folder, the same weights in the 0.1 format).
+
+    plan.json was recorded by vega-hf 0.1, before the convention fields of issue 16: the new-format folder
+    states the 0.1 conventions explicitly; the 0.1 folder's config.json has none of those keys (as 0.1 wrote
+    it), so it must load with the legacy values (VegaConfig.from_dict) and plan the same numbers."""
     root = tmp_path_factory.mktemp("folders")
-    pipe = VegaPipeline(tiny_model(seed=0), tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tiny_tokenizer())
+    model = tiny_model(seed=0, **LEGACY_CONVENTIONS)
+    pipe = VegaPipeline(model, tiny_vae(), FlowMatchEulerDiscreteScheduler(shift=3.0), tiny_tokenizer())
     pipe.save_pretrained(root / "new")
     shutil.copytree(root / "new", root / "old")
     for name in ("model_index.json", "vega_pipeline.py"):
         shutil.copy(LEGACY / name, root / "old" / name)
+    config = json.loads((root / "old" / "model" / "config.json").read_text())
+    for key in (*LEGACY_CONVENTIONS, "vega_hf_convention_version"):
+        del config[key]
+    (root / "old" / "model" / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     return root / "new", root / "old"
 
 
@@ -72,6 +82,7 @@ def test_folder_in_the_old_format_loads_both_ways_and_plans_as_the_old_code_did(
         for loaded in (VegaPipeline.from_pretrained(folder),
                        DiffusionPipeline.from_pretrained(folder, trust_remote_code=True)):
             assert type(loaded) is VegaPipeline
+            assert loaded.model.config.action_marker_expert == "act" and not loaded.model.config.prompt_trailing_space
             out = _plan(loaded, record)
             torch.testing.assert_close(out.actions, want, atol=0, rtol=0)
             torch.testing.assert_close(out.trajectories, torch.tensor(record["trajectories"]), atol=0, rtol=0)

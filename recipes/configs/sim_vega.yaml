@@ -53,6 +53,13 @@ model:
     # residuals (std 0.71 there) 0.81 wide in normalised units, as the residuals of linear dx / 1.48 m are.
     action_mean: [2.48, 0.0126, 0.0106]
     action_std: [0.87, 0.0655, 0.0563]
+    # The shipped vega-sim was trained with vega-hf 0.1's conventions (action markers on the act expert, float
+    # antialiased resize, ViT input from the full frame, stripped prompt); keep them so this recipe rebuilds it.
+    # Delete these four lines to train with the authors' release conventions (VegaConfig's defaults).
+    action_marker_expert: act
+    image_resample: torch_bicubic_antialias
+    vit_input: frame
+    prompt_trailing_space: false
 tokenizer:
   path: outputs/vega-sim/tokenizer
 vae:

@@ -9,7 +9,9 @@ in a JSON): the SigLIP layer count (BAGEL runs ``vit_config.num_hidden_layers - 
 head), the latent table side (``latent_pos_embed`` rows = side^2: 64 in the 7B), the latent patch size
 (``vae2llm`` input = latent channels x patch^2), the timestep frequencies, q/k norm, and for the Vega
 release the act expert's sizes. For BAGEL the act expert gets the paper's sizes (256 / 1024) unless told
-otherwise.
+otherwise. Both write the release's conventions (:data:`RELEASE_CONVENTIONS`: action markers through und, PIL
+bicubic resampling with the release's size rule, the ViT input from the VAE-size image, the prompt's trailing
+space kept at inference, the release's default instruction with its trailing space).
 """
 
 from __future__ import annotations
@@ -21,10 +23,16 @@ from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
 
-from ..models.vega.configuration_vega import VegaConfig
+from ..models.vega.configuration_vega import DEFAULT_INSTRUCTION, VegaConfig
 
 WEIGHT_CANDIDATES = ("ema.safetensors", "model.safetensors.index.json", "model.safetensors")
 PAPER_ACT_SIZES = (256, 1024)  # act expert hidden / MLP width (paper, architecture.md §2)
+# The authors' inference conventions (architecture.md §4, §5, §8), written explicitly into every converted config
+# (so the folder states them, whatever VegaConfig's defaults become); `--set` may override each.
+RELEASE_CONVENTIONS = {"action_marker_expert": "und", "image_resample": "pil_bicubic", "vit_input": "vae_image",
+                       "prompt_trailing_space": True,
+                       # The release's DEFAULT_INSTRUCTION (used when a scene has none) ends with a space.
+                       "default_instruction": DEFAULT_INSTRUCTION + " "}
 _L = "language_model.model."
 
 
@@ -161,7 +169,8 @@ def build_config(llm: dict, vit: dict, shapes: dict[str, tuple[int, ...]], vae_c
         vae_downsample=2 ** (len(vae_config["block_out_channels"]) - 1),
         max_latent_size=_square_side(_shape(shapes, "latent_pos_embed.pos_embed")[0], "latent_pos_embed.pos_embed"),
         timestep_frequencies=_shape(shapes, "time_embedder.mlp.0.weight")[1],
-        qk_norm=f"{_L}layers.0.self_attn.q_norm.weight" in shapes, planner_expert="act", **token_ids)
+        qk_norm=f"{_L}layers.0.self_attn.q_norm.weight" in shapes, planner_expert="act", **token_ids,
+        **RELEASE_CONVENTIONS)
     if layout == "vega":
         if act_sizes is not None:
             raise ValueError("act expert sizes come from the Vega release itself; do not pass act sizes")

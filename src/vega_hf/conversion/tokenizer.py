@@ -2,8 +2,9 @@
 
 Qwen2.5 has 151665 tokens (its added specials end at ``<|file_sep|>`` 151664) while the embedding has
 152064 rows; ``<|action_start|>`` / ``<|action_end|>`` are appended as the next two ids (151665, 151666), so
-the embedding is not resized and their rows are the existing (untrained) padding rows. A tokenizer that
-already carries both markers (the authors' release) is kept as it is.
+the embedding is not resized and their rows are the existing (untrained) padding rows. As in the authors'
+release, the markers are ordinary text tokens: their full-width rows feed the und expert (architecture.md §5).
+A tokenizer that already carries both markers (the authors' release) is kept as it is.
 """
 
 from __future__ import annotations

@@ -29,7 +29,9 @@ logger = logging.getLogger(__name__)
 def instruction_corpus(instructions) -> list[str]:
     """Training texts of the tokenizer: each distinct instruction alone and inside the prompt template."""
     distinct = sorted({t.strip() for t in instructions if t and t.strip()} | {DEFAULT_INSTRUCTION})
-    return [PROMPT_TEMPLATE.format(instruction=t) for t in distinct] + distinct
+    # The stripped template (as the prompts training sees): the corpus of vega-hf 0.1, whose template had no
+    # trailing space, so a retrained tokenizer has the same merges.
+    return [PROMPT_TEMPLATE.rstrip().format(instruction=t) for t in distinct] + distinct
 
 
 def train_sim_tokenizer(instructions, vocab_size: int = 1024):

@@ -33,7 +33,7 @@ from ..utils import poses as P
 from ..models.vega.configuration_vega import VegaConfig
 from ..data.schema import NUM_HISTORY, NUM_POSES
 from ..models.vega.action_space import normalise, plan_to_actions
-from ..models.vega.image_processing import preprocess_frames, resize_image, vae_encode
+from ..models.vega.image_processing import preprocess_frames, resize_frame, vae_encode
 from ..models.vega.packing import pack
 from ..models.vega.sequence import build_training_sample
 
@@ -126,13 +126,13 @@ class VegaTrainingItems(torch.utils.data.Dataset):
         cfg, win = self.config, self.window
         images = _images(ex)
         item = {"index": int(index), "instruction": ex["instruction"], **example_targets(ex, cfg, win)}
-        patch = cfg.vision_config.patch_size
-        item["vit_pixels"] = torch.stack([resize_image(images[f], cfg.vit_image_max_size, patch) for f in win.frames])
+        # Training resizes the ViT input from the full frame (the release's training path, whatever
+        # config.vit_input says about inference), with the config's resampling.
+        item["vit_pixels"] = torch.stack([resize_frame(cfg, images[f], "vit") for f in win.frames])
         if self.precomputed:
             item["latents"] = torch.as_tensor(np.asarray(ex[LATENT_COLUMN], dtype=np.float32))
         else:
-            item["vae_pixels"] = torch.stack([resize_image(images[f], cfg.vae_image_max_size, cfg.vae_stride)
-                                              for f in win.latent_frames])
+            item["vae_pixels"] = torch.stack([resize_frame(cfg, images[f], "vae") for f in win.latent_frames])
         return item
 
 
@@ -245,8 +245,8 @@ def vae_fingerprint(vae) -> str:
 def precompute_latents(rows, config: VegaConfig, vae, window: FrameWindow | None = None, batch_size: int = 32):
     """Add the column ``vega_latents`` (F, C, h, w) float32: posterior means of ``window.latent_frames``.
 
-    The fingerprint covers the rows, the VAE weights, the frames and the image size, so a cached result is
-    reused only for the same inputs (datasets caches next to the source's Arrow files).
+    The fingerprint covers the rows, the VAE weights, the frames, the image size and resampling, so a cached
+    result is reused only for the same inputs (datasets caches next to the source's Arrow files).
     """
     import datasets
 
@@ -257,11 +257,12 @@ def precompute_latents(rows, config: VegaConfig, vae, window: FrameWindow | None
     probe = preprocess_frames([_images(rows[0])[0]], config)[0]
     c = config.latent_channels
     shape = (len(frames), c, probe.shape[2] // config.vae_downsample, probe.shape[3] // config.vae_downsample)
-    key = f"{getattr(rows, '_fingerprint', '')}-{vae_fingerprint(vae)}-{frames}-{config.vae_image_max_size}"
+    key = (f"{getattr(rows, '_fingerprint', '')}-{vae_fingerprint(vae)}-{frames}-{config.vae_image_max_size}"
+           f"-{config.image_resample}")
     fingerprint = hashlib.blake2b(key.encode(), digest_size=16).hexdigest()
 
     def encode(history, future):
-        pixels = torch.stack([resize_image((list(h) + list(f))[i], config.vae_image_max_size, config.vae_stride)
+        pixels = torch.stack([resize_frame(config, (list(h) + list(f))[i], "vae")
                               for h, f in zip(history, future) for i in frames])
         z = encode_latents(vae, pixels).reshape(len(history), *shape)
         return {LATENT_COLUMN: z.numpy()}

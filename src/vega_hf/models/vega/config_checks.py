@@ -44,6 +44,11 @@ def check_choice(name: str, value, allowed) -> None:
         raise ValueError(f"VegaConfig.{name} must be one of {list(allowed)}, got {value!r}")
 
 
+def check_bool(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"VegaConfig.{name} must be true or false, got {value!r}")
+
+
 def check_positive(name: str, value) -> None:
     """A positive integer, at most ``SIZE_LIMITS[name]`` when the field has a limit."""
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:

@@ -15,8 +15,7 @@ from __future__ import annotations
 
 from transformers import AutoConfig, PreTrainedConfig, SiglipVisionConfig
 
-from .config_checks import (check_choice, check_finite, check_positive, check_prob,
-                            check_template)
+from .config_checks import check_bool, check_choice, check_finite, check_positive, check_prob, check_template
 
 # Expert names; the index in this tuple is the expert id stored per token in a packed sequence.
 EXPERT_NAMES = ("und", "gen", "act")
@@ -28,6 +27,17 @@ HISTORY_ACTIONS = ("none", "interleave")
 # residual over repeating the ego's last 0.5 s of motion (constant speed and yaw rate).
 ACTION_PRIORS = ("mean", "constant_velocity")
 LOSS_TYPES = ("velocity", "epsilon")  # velocity = code release (eps - x0); epsilon = paper's written loss
+
+# Conventions of the authors' release (issue 16; architecture.md §4, §5) and of vega-hf 0.1. The defaults are the
+# release's inference behaviour (what `vega-hf convert vega` / `convert bagel` write). A config.json without
+# ``vega_hf_convention_version`` predates these fields and loads with LEGACY_CONVENTIONS (VegaConfig.from_dict),
+# so folders saved by vega-hf 0.1 keep planning as they did.
+ACTION_MARKER_EXPERTS = ("und", "act")  # und = release: markers are text tokens; act = vega-hf 0.1 routing
+IMAGE_RESAMPLES = ("pil_bicubic", "torch_bicubic_antialias")
+VIT_INPUTS = ("vae_image", "frame")
+CONVENTION_VERSION = 2  # 1 = vega-hf 0.1 (implicit: the key is absent from its config.json files)
+LEGACY_CONVENTIONS = {"action_marker_expert": "act", "image_resample": "torch_bicubic_antialias",
+                      "vit_input": "frame", "prompt_trailing_space": False}
 
 # Marker tokens, in the order `processing_vega.train_tokenizer` assigns ids 0..6 in small tokenizers.
 SPECIAL_TOKENS = {
@@ -43,8 +53,8 @@ SPECIAL_TOKENS = {
 PROMPT_TEMPLATE = (
     "You are an intelligent driving agent. You have been given the front-view camera observations for the 3 "
     "past steps and the current step at 2 FPS (T=-1.5s, -1.0s, -0.5s, 0.0s). \n\nYour driving instruction is: "
-    "{instruction} \nPredict the appropriate action for the next 8 steps."
-)
+    "{instruction} \nPredict the appropriate action for the next 8 steps. "
+)  # the trailing space is the release's; training strips it, inference keeps it (prompt_trailing_space)
 DEFAULT_INSTRUCTION = "Drive smoothly and safely according to the observations."
 # world_model="random_frame" names the target frame in the prompt (paper ablation); step is 1-based (x 0.5 s).
 FUTURE_FRAME_TEMPLATE = " Then predict the front-view image of future step {step}."
@@ -84,12 +94,31 @@ class VegaConfig(PreTrainedConfig):
       * prompt: ``prompt_template`` (``str.format`` text whose only placeholder is ``{instruction}``, at least
         once; literal braces as ``{{ }}``), ``default_instruction``, ``future_frame_template`` (only ``{step}``,
         required with ``world_model="random_frame"``), ``max_instruction_tokens`` and the special token ids;
-      * ablation switches: ``planner_expert`` (which expert's tokens carry the action blocks; the act expert
-        exists only when it is the planner), ``world_model`` (future-image target: none / +4 s / +0.5 s / a
-        random step named in the prompt), ``history_actions`` and ``interleave_length`` (image-action pairs per
-        training sequence: that many history frames with a 1-step clean action block after each but the last,
-        the last frame's action being the plan);
-      * training: condition-dropout probabilities, loss weights, ``loss_type``, ``image_timestep_shift``.
+      * ablation switches: ``planner_expert`` (which expert carries the action tokens of every action block,
+        their markers being und text tokens; the act expert exists only when it is the planner),
+        ``world_model`` (future-image target: none / +4 s / +0.5 s / a random step named in the prompt),
+        ``history_actions`` and ``interleave_length`` (image-action pairs per training sequence: that many
+        history frames with a 1-step clean action block after each but the last, the last frame's action
+        being the plan);
+      * training: condition-dropout probabilities, loss weights, ``loss_type``, ``image_timestep_shift``;
+      * conventions (defaults = the authors' release at inference, what ``vega-hf convert`` writes; the
+        vega-hf 0.1 values in :data:`LEGACY_CONVENTIONS` only for models trained that way, e.g. the embedded
+        vega-sim):
+
+        - ``action_marker_expert``: ``"und"`` (release): ``<|action_start|>`` / ``<|action_end|>`` are ordinary
+          text tokens (full-width text embedding, und expert q/k/v/o, norms, MLP, final norm) in every action
+          block: training, inference and interleaved past actions; only the action latent tokens go to the
+          planner expert. ``"act"``: the vega-hf 0.1 routing, the markers on the planner expert reading the first
+          ``planner width`` columns of their text-embedding row;
+        - ``image_resample``: ``"pil_bicubic"`` (release): PIL BICUBIC on uint8 images, sizes by the release's
+          MaxLongEdgeMinShortEdgeResize rule (min short edge = max / 2, no upscaling, max-pixels cap);
+          ``"torch_bicubic_antialias"``: antialiased float bicubic, long side = max size (``fit_size``);
+        - ``vit_input``: ``"vae_image"`` (release inference): the ViT input is resized from the VAE-size image;
+          ``"frame"``: from the full frame (the release's training path; training always does this);
+        - ``prompt_trailing_space``: True (release inference): the formatted prompt is not rstripped, so the
+          template's trailing space is a token before ``<|im_end|>``; False: stripped. Training always strips;
+        - ``vega_hf_convention_version``: written on save (:data:`CONVENTION_VERSION`); absent in a loaded
+          config.json -> the convention fields it lacks take the :data:`LEGACY_CONVENTIONS` values.
 
     Construction validates every field (``ValueError`` naming it): sizes are positive integers at most
     :data:`SIZE_LIMITS` (e.g. 1024 layers / heads, widths 65536, MLP 262144, vocab 4194304: far above the 7B),
@@ -170,6 +199,13 @@ class VegaConfig(PreTrainedConfig):
     loss_type: str = "velocity"
     image_timestep_shift: float = 1.0
 
+    # Conventions (issue 16; see the class docstring). Defaults = the release's inference behaviour.
+    action_marker_expert: str = "und"
+    image_resample: str = "pil_bicubic"
+    vit_input: str = "vae_image"
+    prompt_trailing_space: bool = True
+    vega_hf_convention_version: int = CONVENTION_VERSION
+
     def __post_init__(self, **kwargs):
         if self.rope_parameters is None:
             self.rope_parameters = {"rope_type": "default", "rope_theta": 1_000_000.0}
@@ -198,6 +234,11 @@ class VegaConfig(PreTrainedConfig):
                              "action, so it needs history_actions='interleave' (got "
                              f"{self.history_actions!r})")
         check_choice("loss_type", self.loss_type, LOSS_TYPES)
+        check_choice("action_marker_expert", self.action_marker_expert, ACTION_MARKER_EXPERTS)
+        check_choice("image_resample", self.image_resample, IMAGE_RESAMPLES)
+        check_choice("vit_input", self.vit_input, VIT_INPUTS)
+        check_bool("prompt_trailing_space", self.prompt_trailing_space)
+        check_positive("vega_hf_convention_version", self.vega_hf_convention_version)
         for name in ("num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim", "vocab_size",
                      "max_position_embeddings", "latent_channels", "latent_patch_size", "max_latent_size",
                      "vae_downsample", "action_dim", "action_horizon", "max_action_positions", "num_history_frames",
@@ -237,8 +278,9 @@ class VegaConfig(PreTrainedConfig):
         for name in ("text_dropout_prob", "vision_dropout_prob", "action_dropout_prob"):
             check_prob(name, getattr(self, name))
         check_finite("image_timestep_shift", self.image_timestep_shift, positive=True)
-        # Action markers are text tokens living on the planner expert: their embedding is the first
-        # `planner width` columns of the text-embedding row (the release's narrow-buffer convention).
+        # The action tokens live at the planner width; with action_marker_expert="act" (vega-hf 0.1 only) the
+        # markers do too and read the first `planner width` columns of their text-embedding row. (In the release
+        # the markers are full-width und tokens.)
         if self.planner_hidden_size > self.und_config.hidden_size:
             raise ValueError(f"the planner expert ({self.planner_expert}) must not be wider than und_config "
                              f"({self.planner_hidden_size} > {self.und_config.hidden_size})")
@@ -252,6 +294,14 @@ class VegaConfig(PreTrainedConfig):
             raise ValueError(f"vae_image_max_size / {stride} exceeds max_latent_size ({self.max_latent_size})")
         if self.vit_image_max_size // vc.patch_size > self.vit_max_patches_per_side:
             raise ValueError("vit_image_max_size / patch_size exceeds vision_config.image_size / patch_size")
+
+    @classmethod
+    def from_dict(cls, config_dict: dict, **kwargs):
+        """transformers' ``from_dict``; a dict without ``vega_hf_convention_version`` (a config.json saved by
+        vega-hf 0.1) gets the :data:`LEGACY_CONVENTIONS` values for the convention fields it lacks."""
+        if isinstance(config_dict, dict) and "vega_hf_convention_version" not in config_dict:
+            config_dict = {**LEGACY_CONVENTIONS, **config_dict, "vega_hf_convention_version": 1}
+        return super().from_dict(config_dict, **kwargs)
 
     # ------------------------------------------------------------------------------------- derived values
     def expert_config(self, name: str) -> VegaExpertConfig:

@@ -189,7 +189,8 @@ class VegaModel(VegaPreTrainedModel):
             experts = packed.expert_ids[packed.text_index]
             for n in names:
                 sel = experts == EXPERT_NAMES.index(n)
-                # Narrow experts (act) read the first D_e columns of the text embedding (release convention).
+                # Text ids routed to a narrower expert (only the action markers of action_marker_expert="act", the
+                # vega-hf 0.1 routing) read the first D_e columns of their row. The release's markers are und.
                 sources[n].append((packed.text_index[sel], emb[sel, : self.config.expert_config(n).hidden_size]))
         if packed.vit_patches.numel():
             feats = encode_vit_patches(self.vit_model, packed.vit_patches.to(dtype), packed.vit_position_ids,
@@ -327,13 +328,17 @@ class VegaModel(VegaPreTrainedModel):
 
     # ----------------------------------------------------------------------------------- training forward
     def forward(self, packed: PackedSequence, generator: torch.Generator | None = None,
-                return_dict: bool = True) -> VegaOutput | tuple:
+                return_dict: bool = True, noise: dict | None = None) -> VegaOutput | tuple:
         """Training forward (rectified flow). ``packed`` holds x0 in its noisy blocks; this samples one t per
         noisy block (t = sigmoid(N(0, 1)); images shifted by ``config.image_timestep_shift``) and the noise
-        from ``generator``, and returns the per-token MSE averaged over loss tokens."""
+        from ``generator``, and returns the per-token MSE averaged over loss tokens.
+
+        ``noise`` injects them instead (e.g. to compare with another implementation): ``action_t`` (B_act,)
+        / ``image_t`` (B_vae,) final t per noisy block (no shift applied), ``action_eps`` (N_act, A) /
+        ``image_eps`` (N_vae, D_lat) per noisy token, in packing order; a kind without loss tokens needs none."""
         if packed.expert_ids.device != self.device:
             packed = packed.to(self.device)
-        noised, act_target, img_target = self.add_noise(packed, generator)
+        noised, act_target, img_target = self.add_noise(packed, generator, noise)
         out = self.forward_packed(noised)
         act_pred, img_pred = self.predictions(out, noised)
         act_loss = ((act_pred - act_target) ** 2).mean(-1).mean() if act_pred.numel() else None
@@ -345,23 +350,39 @@ class VegaModel(VegaPreTrainedModel):
                             action_target=act_target, image_prediction=img_pred, image_target=img_target)
         return result if return_dict else result.to_tuple()
 
-    def add_noise(self, packed: PackedSequence, generator: torch.Generator | None = None):
-        """Noise the noisy blocks of a training sequence. Returns (noised packed, action target (N_act, A),
-        image target (N_vae, D_lat)); targets follow ``config.loss_type``."""
+    def add_noise(self, packed: PackedSequence, generator: torch.Generator | None = None, noise: dict | None = None):
+        """Noise the noisy blocks of a training sequence (``noise``: see :meth:`forward`). Returns (noised
+        packed, action target (N_act, A), image target (N_vae, D_lat)); targets follow ``config.loss_type``."""
+        noise = noise or {}
         acts, act_t, act_target = self._noise(packed.action_tokens, packed.action_noisy, packed.action_block,
-                                              generator, shift=1.0)
+                                              generator, 1.0, noise, "action")
         vaes, vae_t, vae_target = self._noise(packed.vae_tokens, packed.vae_noisy, packed.vae_block, generator,
-                                              shift=self.config.image_timestep_shift)
+                                              self.config.image_timestep_shift, noise, "image")
         noised = packed.replace(action_tokens=acts, action_timesteps=act_t, vae_tokens=vaes, vae_timesteps=vae_t)
         return noised, act_target, vae_target
 
-    def _noise(self, x0, noisy, block, generator, shift: float):
+    def _noise(self, x0, noisy, block, generator, shift: float, noise: dict, kind: str):
         device = x0.device
+        t_noisy, eps_noisy = noise.get(f"{kind}_t"), noise.get(f"{kind}_eps")
+        ids = torch.unique(block[noisy])
+        for name, value, want in ((f"{kind}_t", t_noisy, (len(ids),)),
+                                  (f"{kind}_eps", eps_noisy, (int(noisy.sum()), x0.shape[1]))):
+            got = None if value is None else tuple(torch.as_tensor(value).shape)
+            if got is not None and got != want:
+                raise ValueError(f"noise[{name!r}]: expected shape {want} (per noisy block / token), got {got}")
         gen_device = generator.device if generator is not None else device
         n_blocks = int(block.max()) + 1 if block.numel() else 0
-        t_block = torch.sigmoid(torch.randn(n_blocks, generator=generator, device=gen_device)).to(device)
-        t_block = shift * t_block / (1 + (shift - 1) * t_block)
-        eps = torch.randn(x0.shape, generator=generator, device=gen_device).to(device)
+        if t_noisy is None:
+            t_block = torch.sigmoid(torch.randn(n_blocks, generator=generator, device=gen_device)).to(device)
+            t_block = shift * t_block / (1 + (shift - 1) * t_block)
+        else:  # injected: the final t of each noisy block, in order
+            t_block = torch.zeros(n_blocks, device=device)
+            t_block[ids] = torch.as_tensor(t_noisy, dtype=torch.float32).to(device)
+        if eps_noisy is None:
+            eps = torch.randn(x0.shape, generator=generator, device=gen_device).to(device)
+        else:
+            eps = torch.zeros_like(x0)
+            eps[noisy] = torch.as_tensor(eps_noisy, dtype=x0.dtype).to(device)
         t = torch.where(noisy, t_block[block], torch.zeros_like(t_block[block]))
         x_t = torch.where(noisy[:, None], (1 - t[:, None]) * x0 + t[:, None] * eps, x0)
         target = eps - x0 if self.config.loss_type == "velocity" else eps

@@ -211,6 +211,9 @@ class _Builder:
     def __init__(self, config: VegaConfig):
         self.config = config
         self.planner = EXPERT_NAMES.index(config.planner_expert)
+        # Expert of <|action_start|> / <|action_end|>: und (the release: markers are text tokens, in training,
+        # inference and interleaved past actions alike), or the planner (action_marker_expert="act", vega-hf 0.1).
+        self.action_marker = self.planner if config.action_marker_expert == "act" else UND
         self.expert, self.pos, self.seq, self.noisy = [], [], [], []
         self.text_ids, self.text_index = [], []
         self.vit = {"patches": [], "index": [], "pos": [], "grid": []}
@@ -262,12 +265,12 @@ class _Builder:
             if actions.ndim != 2 or actions.shape[1] != c.action_dim or not 1 <= len(actions) <= c.max_action_positions:
                 raise ValueError(f"action block must be (1 <= n <= {c.max_action_positions}, {c.action_dim}), "
                                  f"got {tuple(actions.shape)}")
-            self._marker(c.action_start_token_id, self.planner, pos, seq, n)
+            self._marker(c.action_start_token_id, self.action_marker, pos, seq, n)
             self.act["index"].append(torch.arange(self.cursor, self.cursor + len(actions)))
             for _ in range(len(actions)):
                 self._token(self.planner, pos, seq, n)
             self._fill(self.act, actions, block, torch.arange(len(actions)))
-            self._marker(c.action_end_token_id, self.planner, pos, seq, n)
+            self._marker(c.action_end_token_id, self.action_marker, pos, seq, n)
         self.spans.append(BlockSpan(seq, block.kind, block.name, start, self.cursor, pos, n))
 
     @staticmethod

@@ -17,8 +17,9 @@ Rules (architecture.md §5)
 * Blocks: text (``im_start`` + prompt + ``im_end``, causal inside), ViT image and VAE image
   (``vision_start`` + tokens + ``vision_end``), action (``action_start`` + steps + ``action_end``); full
   attention inside non-text blocks.
-* Experts: text, ViT tokens and all image markers -> und; VAE tokens -> gen; action blocks (markers
-  included) -> the planner expert (``config.planner_expert``).
+* Experts: text, ViT tokens and every marker (image and action markers) -> und, as in the release; VAE
+  tokens -> gen; action tokens -> the planner expert (``config.planner_expert``). With
+  ``config.action_marker_expert="act"`` (vega-hf 0.1 models only) the action markers go to the planner too.
 * Mask: block lower-triangular; a block sees every earlier block of its own sequence except noisy ones; a
   noisy block's columns are hidden from every other block; sequences never see each other.
 * RoPE ids: text ids are consecutive; all tokens of an image / action block share one id; a noisy block does
@@ -35,7 +36,7 @@ world model on. 23 tokens (``*`` = noisy: loss block, invisible to other blocks)
     idx   0  1  2  3 | 4  5  6  7 | 8  9 10 | 11 12 13 14 | 15 16 17 18 | 19 20 21 22
     block VAE frame  | ViT frame  | text    | *action     | clean action| *future VAE
     token vs v  v  ve| vs p  p  ve| is w ie | as a  a  ae | as a  a  ae | vs v  v  ve
-    exprt U  G  G  U | U  U  U  U | U  U  U | A  A  A  A  | A  A  A  A  | U  G  G  U
+    exprt U  G  G  U | U  U  U  U | U  U  U | U  A  A  U  | U  A  A  U  | U  G  G  U
     rope  0  0  0  0 | 1  1  1  1 | 2  3  4 | 5  5  5  5  | 5  5  5  5  | 6  6  6  6
 
     mask rows (True columns): VAE 0-3 -> 0-3; ViT 4-7 -> 0-7; text row i (8-10) -> 0..i;
@@ -105,9 +106,10 @@ def history_blocks(config: VegaConfig, history_latents, history_pixels, past_act
 
 
 def prompt_block(config: VegaConfig, tokenizer, instruction: str | None, future_index: int | None = None,
-                 dropped: bool = False) -> tuple[Block, bool]:
-    """The instruction block and whether the instruction was truncated (see ``tokenize_prompt``)."""
-    ids, truncated = tokenize_prompt(config, tokenizer, instruction, future_index)
+                 dropped: bool = False, training: bool = False) -> tuple[Block, bool]:
+    """The instruction block and whether the instruction was truncated (see ``tokenize_prompt``; ``training``
+    always rstrips the prompt, inference keeps a trailing space with ``config.prompt_trailing_space``)."""
+    ids, truncated = tokenize_prompt(config, tokenizer, instruction, future_index, training=training)
     return Block("text", ids, dropped=dropped, name="instruction"), truncated
 
 
@@ -179,7 +181,7 @@ def build_training_sample(config: VegaConfig, tokenizer, *, history_latents, his
                              f"got {future_index}")
     blocks = history_blocks(config, history_latents, history_pixels, past_actions,
                             drop_vision=drop_vision, drop_past_actions=drop_action)
-    blocks.append(prompt_block(config, tokenizer, instruction, future_index, dropped=drop_text)[0])
+    blocks.append(prompt_block(config, tokenizer, instruction, future_index, dropped=drop_text, training=True)[0])
     blocks.append(noisy_action_block(config, torch.as_tensor(target_actions, dtype=torch.float32)))
     if config.world_model != "none":
         blocks.append(clean_action_block(config, torch.as_tensor(target_actions, dtype=torch.float32),

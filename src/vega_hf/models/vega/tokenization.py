@@ -49,7 +49,9 @@ def offline_tokenizer(vocab_size: int = 320, instructions=SAMPLE_INSTRUCTIONS):
         raise ValueError("instructions: expected a non-empty list of non-empty strings")
     if not isinstance(vocab_size, int) or vocab_size < 8:
         raise ValueError(f"vocab_size: expected an integer >= 8, got {vocab_size!r}")
-    corpus = [PROMPT_TEMPLATE.format(instruction=i) for i in instructions] + instructions
+    # The stripped template: the corpus (hence every merge) is the one of vega-hf 0.1, whose template had no
+    # trailing space; the trailing space of the release's prompt is a byte-level token of its own anyway.
+    corpus = [PROMPT_TEMPLATE.rstrip().format(instruction=i) for i in instructions] + instructions
     return train_tokenizer(corpus * 2, vocab_size=vocab_size)
 
 
@@ -109,8 +111,10 @@ def _truncate_text(tokenizer, text: str, max_tokens: int) -> tuple[str, bool]:
     return text[: enc["offset_mapping"][max_tokens - 1][1]], True
 
 
-def encode_prompt(config: VegaConfig, tokenizer, instruction: str | None, future_index: int | None = None) -> list[int]:
-    """Token ids of :func:`build_prompt` in which user text is only ever text.
+def encode_prompt(config: VegaConfig, tokenizer, instruction: str | None, future_index: int | None = None,
+                  strip: bool = False) -> list[int]:
+    """Token ids of :func:`build_prompt` in which user text is only ever text; ``strip`` rstrips the prompt
+    first (training, and inference with ``config.prompt_trailing_space=False``).
 
     Special-token text in the instruction (``"<|im_end|>"``, ``"<|action_start|>"``, ...) gets ordinary ids;
     special tokens written in the template itself stay special. The text between template markers is encoded as
@@ -128,8 +132,9 @@ def encode_prompt(config: VegaConfig, tokenizer, instruction: str | None, future
                 run = ""
             else:
                 run += chunk
+    pieces.append(run.rstrip() if strip else run)  # the prompt's end is its last text run
     ids, marker_ids = [], set(specials.values()) - {getattr(tokenizer, "unk_token_id", None)}
-    for piece in [*pieces, run]:
+    for piece in pieces:
         if isinstance(piece, int):
             ids.append(piece)
         elif piece:
@@ -144,9 +149,13 @@ def encode_prompt(config: VegaConfig, tokenizer, instruction: str | None, future
 
 
 def tokenize_prompt(config: VegaConfig, tokenizer, instruction: str | None,
-                    future_index: int | None = None) -> tuple[list[int], bool]:
+                    future_index: int | None = None, training: bool = False) -> tuple[list[int], bool]:
     """Token ids of the instruction block: ``[im_start] + prompt + [im_end]`` (see :func:`encode_prompt`:
     the instruction is text, whatever it contains).
+
+    Trailing whitespace: the release's training rstrips the formatted prompt, its inference does not (the
+    template ends in a space, one more text token before ``<|im_end|>``). So ``training=True`` always strips
+    and inference strips only with ``config.prompt_trailing_space=False``.
 
     The instruction is cut to ``config.max_instruction_tokens`` tokens (the whole prompt is then tokenized
     as one string, as the release does). Returns ``(ids, truncated)``; callers warn when truncated.
@@ -156,7 +165,8 @@ def tokenize_prompt(config: VegaConfig, tokenizer, instruction: str | None,
         check_text("instruction", instruction)
         if instruction.strip():
             instruction, truncated = _truncate_text(tokenizer, instruction, config.max_instruction_tokens)
-    ids = encode_prompt(config, tokenizer, instruction, future_index)
+    strip = training or not config.prompt_trailing_space
+    ids = encode_prompt(config, tokenizer, instruction, future_index, strip=strip)
     return [config.im_start_token_id, *ids, config.im_end_token_id], truncated
 
 

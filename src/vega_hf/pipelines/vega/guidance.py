@@ -6,12 +6,13 @@ Guidance is nested, not additive. Actions (per-token renorm after the text stage
     v_txt = v_notext + s_text (v_cond - v_notext)
     v_txt <- v_txt * clamp(|v_cond| / |v_txt|, renorm_min, 1)      norms over the A channels of each step
     v     = v_noimg + s_img (v_txt - v_noimg)
-Future image (contexts cond / no-text / no-image / no-action, all continuing the clean planned action except
-no-action), one more nesting level, then a global renorm over each image (BAGEL's image-generation default):
+Future image (contexts cond / no-text / no-image, each continuing the clean planned action, and no-action,
+the prefix before the action), nested as the release's ``cfg_renorm_type="text_channel"``: the text stage is
+renormed per token against v_cond as for actions, then the action stage, then the image stage:
     v_txt = v_notext + s_text (v_cond - v_notext)
-    v_img = v_noimg + s_img (v_txt - v_noimg)
-    v     = v_noact + s_act (v_img - v_noact)
-    v    <- v * clamp(||v_cond|| / ||v||, renorm_min, 1)              norm over all tokens and channels
+    v_txt <- v_txt * clamp(|v_cond| / |v_txt|, renorm_min, 1)      norms over the D_lat channels of each token
+    v_act = v_noact + s_act (v_txt - v_noact)
+    v     = v_noimg + s_img (v_act - v_noimg)
 A scale of exactly 1 removes its stage (its context is then not evaluated at all).
 """
 
@@ -21,6 +22,19 @@ import operator
 
 import numpy as np
 import torch
+
+
+def as_velocity(raw: torch.Tensor, x_t: torch.Tensor, sigma, loss_type: str) -> torch.Tensor:
+    """Head outputs of the CFG branches -> velocities v = eps - x0, before guidance (which compares norms):
+    unchanged for ``loss_type="velocity"``; for ``"epsilon"``, :func:`~vega_hf.models.vega.modeling_vega.
+    prediction_to_velocity` at the branches' input ``x_t`` (broadcast) and noise level ``sigma`` (the one the
+    model was fed)."""
+    if loss_type == "velocity":
+        return raw
+    from ...models.vega.modeling_vega import prediction_to_velocity
+
+    t = torch.as_tensor(float(sigma), dtype=raw.dtype, device=raw.device)
+    return prediction_to_velocity(raw, x_t.to(raw), t, loss_type)
 
 
 def _renorm(v: torch.Tensor, v_ref: torch.Tensor, dims, renorm_min: float) -> torch.Tensor:
@@ -44,17 +58,17 @@ def guide_actions(v_cond, v_notext=None, v_noimg=None, text_scale: float = 4.0, 
 
 def guide_image(v_cond, v_notext=None, v_noimg=None, v_noact=None, text_scale: float = 4.0,
                 image_scale: float = 2.0, action_scale: float = 2.0, renorm_min: float = 0.0) -> torch.Tensor:
-    """Nested text / image / action CFG for image token velocities (B, N_tok, D_lat), global renorm per image."""
+    """Nested text / action / image CFG for image token velocities (B, N_tok, D_lat), the release's
+    ``text_channel`` order: per-token renorm after the text stage (module docstring); ``None`` skips a stage.
+    (When text guidance is off the release skips every stage; here the others still apply.)"""
     v = v_cond
     if v_notext is not None:
-        v = v_notext + text_scale * (v - v_notext)
-    if v_noimg is not None:
-        v = v_noimg + image_scale * (v - v_noimg)
+        v = _renorm(v_notext + text_scale * (v_cond - v_notext), v_cond, -1, renorm_min)
     if v_noact is not None:
         v = v_noact + action_scale * (v - v_noact)
-    if v is v_cond:
-        return v
-    return _renorm(v, v_cond, tuple(range(1, v.ndim)), renorm_min)
+    if v_noimg is not None:
+        v = v_noimg + image_scale * (v - v_noimg)
+    return v
 
 
 def medoid_index(plans) -> int:

@@ -22,7 +22,7 @@ import torch
 
 from ...models.vega.configuration_vega import VegaConfig
 from ...models.vega.action_space import normalise
-from ...models.vega.image_processing import fit_size
+from ...models.vega.image_processing import vae_input_size
 from ...models.vega.tokenization import check_text
 
 # "Wildly wrong" frame sizes: the model sees 16:9 CAM_F0 frames resized to a few hundred pixels.
@@ -64,7 +64,7 @@ class VegaRequest:
     def latent_shape(self, config: VegaConfig) -> tuple[int, int, int]:
         """(C, h, w) of one frame's VAE latent (all frames of a request share one size)."""
         w, h = frame_size(self.frames[0][0], "images[0][0]")
-        vw, vh = fit_size(w, h, config.vae_image_max_size, config.vae_stride)
+        vw, vh = vae_input_size(config, w, h)
         return config.latent_channels, vh // config.vae_downsample, vw // config.vae_downsample
 
 

@@ -9,13 +9,16 @@ One call (architecture.md §8), B scenes, N trajectories per scene, T = 8 steps:
   2. each scene's prefix (history + instruction) is prefilled once: one copy of the history shared by the
      cond / no-text contexts, plus the text-only no-image sequence (:mod:`.prefix_cache`);
   3. Euler on the shifted grid (t = 1 is noise), each step ONE forward of the B x contexts x N noisy action
-     blocks against the cache, nested CFG with per-token renorm (:mod:`.guidance`);
+     blocks against the cache, nested CFG with per-token renorm (:mod:`.guidance`); a ``loss_type="epsilon"``
+     model's outputs are first turned into velocities (``prediction_to_velocity``), here and for the image;
   4. best-of-N: ``select(scene, plans) -> index`` per scene, or ``select="medoid"`` (the consensus plan,
      :func:`~.guidance.medoid_index`); plan 0 without ``select``;
   5. optionally the future image: the chosen clean plan is appended to the cached contexts (one forward), then
      a second Euler loop runs only the image tokens of the cond / no-text / no-image / no-action contexts.
-     The release does not document its image CFG; the nesting, the global renorm and the defaults (50 points,
-     shift 3, scales 4 / 2 / 2) follow BAGEL's image generation and are this project's choice.
+     The no-action context is the prefix before the plan (its noisy image at RoPE id r, as the release's
+     inference_image); the nesting is the release's ``cfg_renorm_type="text_channel"`` (text renormed per token,
+     then action, then image, :func:`~.guidance.guide_image`); defaults 50 points, shift 3, scales 4 / 2 / 2
+     (the release's notebook).
 
 Planning settings a call leaves out come from the folder's ``sampling`` (model_index.json; e.g. settings tuned
 for a small model on a validation split), then from the paper (:data:`~.input_checks.PAPER_SAMPLING`; the
@@ -44,7 +47,7 @@ from ...models.vega.sequence import clean_action_block, noisy_action_block, nois
 from ...models.vega.tokenization import check_tokenizer
 from .folder import FolderFormatMixin
 from .frame_cache import FrameCacheMixin, encode_history_cached
-from .guidance import choose_plans, guide_actions, guide_image
+from .guidance import as_velocity, choose_plans, guide_actions, guide_image
 from .input_checks import (PAPER_SAMPLING, check_call_settings, check_future_settings, check_generator, check_noise,
                            check_request, check_sampling)
 from .output_checks import check_callback, check_callback_output, check_plan_output, check_velocity_output
@@ -186,6 +189,7 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
                 if self.interrupt:
                     break
                 raw = evaluator.velocities(chunk).action.to(x.device).reshape(b, c, n, t, a)
+                raw = as_velocity(raw, x[:, None], sched.sigmas[i], config.loss_type)
                 parts = dict(zip(contexts, raw.unbind(1)))
                 v = guide_actions(parts["cond"], parts.get("no_text"), parts.get("no_image"), text_scale, image_scale)
                 check_velocity_output("action", i, raw, v)
@@ -207,13 +211,9 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
         seqs, ids = [], []
         for i in range(b):
             for j, name in enumerate(names):
-                block = noisy_image_block(config, noise[i].cpu(), t0)
-                if name == "no_action":  # training drops the clean plan but keeps its RoPE id: image at r + 1
-                    seqs.append([clean_action_block(config, plans[i], dropped=True), block])
-                    ids.append(table.index[i]["cond"])
-                else:
-                    seqs.append([block])
-                    ids.append(base + i * len(with_plan) + j)
+                seqs.append([noisy_image_block(config, noise[i].cpu(), t0)])
+                # no-action continues the cond prefix as it was before the plan (the release): image at RoPE id r
+                ids.append(table.index[i]["cond"] if name == "no_action" else base + i * len(with_plan) + j)
         return ext, self._place(ext, pack(seqs, config, prefix=ext.state, contexts=ids))
 
     def sample_future_image(self, evaluator, table, plans, noise, num_inference_steps, timestep_shift, text_scale,
@@ -237,6 +237,7 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
                 if self.interrupt:
                     break
                 raw = ext.velocities(chunk).image.to(x.device).reshape(b, len(names), n_tok, d)
+                raw = as_velocity(raw, x[:, None], sched.sigmas[i], config.loss_type)
                 parts = dict(zip(names, raw.unbind(1)))
                 v = guide_image(parts["cond"], parts.get("no_text"), parts.get("no_image"), parts.get("no_action"),
                                 text_scale, image_scale, action_scale)
