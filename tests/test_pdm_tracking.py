@@ -7,6 +7,7 @@ from vega_hf.eval.testing import accelerating_plan, constant_speed_plan
 from vega_hf.eval.tracking import (
     HEADING,
     VX,
+    LQRConfig,
     fit_velocity_curvature_profiles,
     interpolate_plan,
     simulate,
@@ -48,9 +49,11 @@ def test_interpolation_takes_the_short_way_across_pi():
 
 
 def test_velocity_fit_recovers_constant_acceleration():
+    # The textbook fit (a true jerk penalty) recovers a constant acceleration; the devkit's default fit
+    # penalises the acceleration itself (tests/test_pdm_parity.py).
     t = np.arange(41) * 0.1
     poses = np.stack([5.0 * t + 0.5 * 1.5 * t ** 2, 0 * t, 0 * t], -1)[None]
-    v, a, k, _ = fit_velocity_curvature_profiles(poses, 0.1)
+    v, a, k, _ = fit_velocity_curvature_profiles(poses, 0.1, LQRConfig(jerk_regularizer="difference"))
     assert v.shape == (1, 40) and a.shape == (1, 39) and k.shape == (1, 40)
     np.testing.assert_allclose(a[0, 2:-2], 1.5, atol=0.05)
     np.testing.assert_allclose(v[0, 1:-1], 5.0 + 1.5 * (t[1:-2] + 0.05), atol=0.05)

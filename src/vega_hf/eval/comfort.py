@@ -24,7 +24,20 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from ..sim.geometry import EgoParameters, EgoState
-from .tracking import AX, AY, HEADING, STATE_SIZE, VX, YAW_ACC, YAW_RATE, X, Y
+from ..utils.poses import wrap_angle
+from .tracking import (
+    AX,
+    AY,
+    HEADING,
+    STATE_SIZE,
+    STEER,
+    VX,
+    VY,
+    YAW_ACC,
+    YAW_RATE,
+    X,
+    Y,
+)
 
 MIN_LON_ACCEL, MAX_LON_ACCEL = -4.05, 2.40
 MAX_ABS_LAT_ACCEL = 4.89
@@ -102,15 +115,21 @@ def comfort_v2(states: np.ndarray, dt: float = 0.1, params: EgoParameters = EgoP
 COMFORT_COLUMNS = ("lon_accel", "lat_accel", "jerk", "lon_jerk", "yaw_accel", "yaw_rate")
 
 
-def history_states(ego: EgoState, dt: float = 0.1, interval: float = 0.5) -> np.ndarray:
+def history_states(ego: EgoState, dt: float = 0.1, interval: float = 0.5, from_states: bool = True) -> np.ndarray:
     """Human history states for HC: (K, 11) at t = -1.5, -1.4, ..., -0.2 s in the ego frame at t0.
 
     The devkit samples the logged past trajectory from its start to its end at 0.1 s, end excluded, and
-    drops the last sample (so t = -0.1 s is missing; it then treats the padded sequence as uniform). A scene
-    here only carries the 2 Hz history poses, so the dynamic fields are estimated from them: speed from the
-    displacements along the heading, acceleration and yaw rate / yaw acceleration by finite differences
-    (t0 takes the known velocity and acceleration), all linearly interpolated to the 0.1 s grid.
+    drops the last sample (so t = -0.1 s is missing; it then treats the padded sequence as uniform).
+
+    With ``ego.history_states`` (and ``from_states``) those logged states are interpolated as nuPlan's
+    ``InterpolatedTrajectory`` does: x, y, vx, vy, ax, ay and the steering angle linearly, the heading on
+    the unwrapped angle; the yaw rate, yaw acceleration and steering rate come out 0 because nuPlan rebuilds
+    interpolated ego states without them. Otherwise (sim scenes carry only the 2 Hz poses) the dynamic
+    fields are estimated from the poses: speed from the displacements along the heading, acceleration and
+    yaw rate / yaw acceleration by finite differences (t0 takes the known velocity and acceleration).
     """
+    if from_states and getattr(ego, "history_states", None) is not None:
+        return _history_from_states(np.asarray(ego.history_states, dtype=np.float64), dt, interval)
     poses = np.asarray(ego.history_poses, dtype=np.float64).reshape(-1, 3)
     k = len(poses)
     knot_t = (np.arange(k) - (k - 1)) * interval  # ..., -0.5, 0.0
@@ -136,6 +155,20 @@ def history_states(ego: EgoState, dt: float = 0.1, interval: float = 0.5) -> np.
     out[:, AX] = np.interp(query, knot_t, accel)
     out[:, YAW_RATE] = np.interp(query, knot_t, yaw_rate)
     out[:, YAW_ACC] = np.interp(query, knot_t, yaw_acc)
+    return out
+
+
+def _history_from_states(states: np.ndarray, dt: float, interval: float) -> np.ndarray:
+    if states.ndim != 2 or states.shape[1] != STATE_SIZE or len(states) < 2 or not np.isfinite(states).all():
+        raise ValueError(f"history_states: expected finite (K >= 2, {STATE_SIZE}) states, got shape {states.shape}")
+    k = len(states)
+    knot_us = (np.arange(k) - (k - 1)) * round(interval * 1e6)  # integer microseconds, as the devkit
+    step_us = round(dt * 1e6)
+    query_us = np.arange(knot_us[0], knot_us[-1], step_us)[:-1]  # end excluded, then the last one dropped
+    out = np.zeros((len(query_us), STATE_SIZE))
+    for c in (X, Y, VX, VY, AX, AY, STEER):
+        out[:, c] = np.interp(query_us, knot_us, states[:, c])
+    out[:, HEADING] = wrap_angle(np.interp(query_us, knot_us, np.unwrap(states[:, HEADING])))
     return out
 
 

@@ -85,7 +85,13 @@ def ego_areas(ego: EgoGeometry, prim: ScenePrimitives) -> EgoAreas:
 
 
 def _relative_angle(ego_states: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Angle between the ego heading and rear axle -> point, (N,) from states (N, 11) and points (N, 2)."""
+    """Angle between the ego heading and rear axle -> point, (N,) from states (N, 11) and points (N, 2).
+
+    The devkit (nuPlan's ``get_agent_relative_angle``) takes the arccos of an unclipped cosine: an object
+    exactly on the ego's line can get NaN there when the cosine rounds above 1 in global coordinates, and
+    then counts as neither ahead nor behind (TTC ignores it from that contact on). We clip, so it is dead
+    ahead; the devkit's outcome depends on the last bit of its global coordinates (golden scene s37).
+    """
     rel = points - ego_states[:, :2]
     norm = np.linalg.norm(rel, axis=-1)
     cos = (np.cos(ego_states[:, HEADING]) * rel[:, 0] + np.sin(ego_states[:, HEADING]) * rel[:, 1])

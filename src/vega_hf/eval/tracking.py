@@ -13,6 +13,12 @@ State layout (the devkit's ``StateIndex``; rear-axle referenced, ego frame at t0
     0 x, 1 y, 2 heading, 3 vx, 4 vy, 5 ax, 6 ay, 7 steering angle, 8 steering rate,
     9 angular velocity, 10 angular acceleration.
 
+The velocity fit's regulariser (``LQRConfig.jerk_regularizer``): the devkit's
+``_make_banded_difference_matrix`` writes the +1 band and then the -1 band over it, so every row but the
+last keeps only -1 on its diagonal: the "jerk" penalty is in effect sum_{j < M-3} a_j^2 + (a_{M-2} - a_{M-3})^2
+(a penalty on the size of the acceleration, plus one true difference at the end). ``"devkit"`` (default)
+builds exactly that matrix; ``"difference"`` builds the textbook first-difference matrix (true jerk penalty).
+
 Deviation from the devkit, numerically negligible: the regularised least-squares fits of the velocity and
 curvature profiles solve the (symmetric positive-definite) normal equations with ``np.linalg.solve``
 instead of forming ``pinv``; both give the same unique minimiser.
@@ -24,11 +30,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..utils.poses import wrap_angle
 from ..sim.geometry import EgoParameters, EgoState
+from ..utils.poses import wrap_angle
 
 X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, YAW_RATE, YAW_ACC = range(11)
 STATE_SIZE = 11
+JERK_REGULARIZERS = ("devkit", "difference")
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,12 @@ class LQRConfig:
     initial_curvature_penalty: float = 1e-10
     stopping_proportional_gain: float = 0.5
     stopping_velocity: float = 0.2  # m/s
+    # "devkit": the devkit's banded matrix (see the module docstring); "difference": a true jerk penalty.
+    jerk_regularizer: str = "devkit"
+
+    def __post_init__(self):
+        if self.jerk_regularizer not in JERK_REGULARIZERS:
+            raise ValueError(f"jerk_regularizer: expected one of {JERK_REGULARIZERS}, got {self.jerk_regularizer!r}")
 
 
 @dataclass(frozen=True)
@@ -67,50 +80,132 @@ def _check_plans(plans) -> np.ndarray:
     return plans
 
 
-def interpolate_plan(plans, interval: float = 0.5, dt: float = 0.1, num_steps: int = 41) -> np.ndarray:
+def interpolate_plan(plans, interval: float = 0.5, dt: float = 0.1, num_steps: int = 41,
+                     time_us: int | None = None) -> np.ndarray:
     """Interpolate plans (without t0) to ``num_steps`` poses at ``dt``, the initial pose (0, 0, 0) first.
 
     Args:
         plans: (P, T, 3) or (T, 3) poses at t = interval, 2 * interval, ... in the ego frame at t0.
+        time_us: the t0 timestamp (microseconds) to reproduce the devkit's integer-microsecond knot and query
+            times (:func:`devkit_times`); None = exact times.
     Returns:
         (P, num_steps, 3) poses at t = 0, dt, ..., (num_steps - 1) * dt; headings wrapped to [-pi, pi).
     """
     plans = _check_plans(plans)
     p, t = plans.shape[:2]
     knots = np.concatenate([np.zeros((p, 1, 3)), plans], axis=1)  # (P, T + 1, 3)
-    knot_t = np.arange(t + 1) * interval
-    heading = np.unwrap(knots[..., 2], axis=-1)
-    query = np.minimum(np.arange(num_steps) * dt, knot_t[-1])
-    idx = np.clip(np.searchsorted(knot_t, query, side="right") - 1, 0, t - 1)
-    w = (query - knot_t[idx]) / interval  # (num_steps,)
-    out = np.empty((p, num_steps, 3))
-    for c, values in enumerate((knots[..., 0], knots[..., 1], heading)):
-        out[..., c] = values[:, idx] * (1.0 - w) + values[:, idx + 1] * w
-    out[..., 2] = wrap_angle(out[..., 2])
-    return out
+    knot_t = np.concatenate([[0.0], devkit_times(time_us, interval, t, start=interval)])
+    return interpolate_poses(knot_t, knots, devkit_times(time_us, dt, num_steps))
+
+
+def sample_reference_trajectory(trajectory, dt: float = 0.1, num_steps: int = 41,
+                                time_us: int | None = None) -> np.ndarray:
+    """PDM-Closed's trajectory (N, 4) rows (t, x, y, heading), t from 0 -> (num_steps, 3) poses at ``dt``.
+
+    The devkit's ``get_trajectory_as_array``: the trajectory is sampled at t = 0, dt, ..., clipped to its
+    last time (the last pose is held), x, y linear and the heading on the unwrapped angle.
+    """
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 4 or len(traj) < 2 or not np.isfinite(traj).all():
+        raise ValueError(f"reference_trajectory: expected finite (N >= 2, 4) rows (t, x, y, heading), got "
+                         f"shape {traj.shape}")
+    if np.any(np.diff(traj[:, 0]) <= 0):
+        raise ValueError("reference_trajectory: expected strictly increasing times in column 0")
+    return interpolate_poses(traj[:, 0], traj[:, 1:], devkit_times(time_us, dt, num_steps))
 
 
 def initial_state(ego: EgoState, ego_parameters: EgoParameters = EgoParameters()) -> np.ndarray:
     """(11,) state array at t0 from an ``EgoState`` (pose (0, 0, 0) in its own frame).
 
-    The scene carries no yaw rate (the devkit takes it from the logged ego state), so it starts at the
-    bicycle model's own value vx * tan(steering) / wheelbase: a car already turning at t0 then shows no
-    artificial yaw-acceleration spike in the first step. The yaw acceleration starts at 0.
+    The devkit starts from ``ego_state_to_state_array(initial_ego_state)``: the logged yaw rate, yaw
+    acceleration and steering rate (all 0 for NAVSIM logs, whose ego states are built without them). When
+    ``ego.yaw_rate`` is None (sim scenes) the yaw rate starts at the bicycle model's own value
+    vx * tan(steering) / wheelbase, so a car already turning at t0 shows no artificial yaw-acceleration spike.
     """
     s = np.zeros(STATE_SIZE)
     s[VX], s[VY] = ego.velocity
     s[AX], s[AY] = ego.acceleration
     s[STEER] = ego.steering_angle
-    s[YAW_RATE] = s[VX] * np.tan(s[STEER]) / ego_parameters.wheelbase
+    s[STEER_RATE] = float(getattr(ego, "steering_rate", 0.0) or 0.0)
+    yaw_rate = getattr(ego, "yaw_rate", None)
+    s[YAW_RATE] = s[VX] * np.tan(s[STEER]) / ego_parameters.wheelbase if yaw_rate is None else float(yaw_rate)
+    s[YAW_ACC] = float(getattr(ego, "yaw_acceleration", 0.0) or 0.0)
     return s
+
+
+def devkit_times(time_us: int | None, interval: float, count: int, start: float = 0.0) -> np.ndarray:
+    """Times (s, relative to t0) of ``count`` samples at ``start + k * interval`` as the devkit makes them.
+
+    The devkit adds the offsets to the absolute time in float seconds and truncates to integer microseconds
+    (``int(t * 1e6)``); with ``time_us`` (the t0 timestamp, microseconds) this returns those truncated times
+    relative to t0, else the exact offsets.
+    """
+    offsets = start + np.arange(count) * interval
+    if time_us is None:
+        return offsets
+    t0_s = int(time_us) * 1e-6  # nuPlan's TimePoint.time_s
+    absolute = (np.arange(0.0, count * interval - 0.5 * interval, interval)[:count] + start) + t0_s
+    return np.array([int(t * 1e6) - int(time_us) for t in absolute], dtype=np.float64) * 1e-6
+
+
+def interpolate_poses(knot_times, knots, query) -> np.ndarray:
+    """Linear interpolation of poses (x, y linear, heading on the unwrapped angle, as nuPlan's
+    ``InterpolatedTrajectory``), queries clipped to the knot range.
+
+    Args:
+        knot_times: (N,) increasing seconds.
+        knots: (P, N, 3) or (N, 3) poses at ``knot_times``.
+        query: (Q,) seconds.
+    Returns:
+        (P, Q, 3) (or (Q, 3)) poses, headings wrapped to [-pi, pi).
+    """
+    knots = np.asarray(knots, dtype=np.float64)
+    single = knots.ndim == 2
+    knots = knots[None] if single else knots
+    knot_t = np.asarray(knot_times, dtype=np.float64)
+    n = len(knot_t)
+    query = np.clip(np.asarray(query, dtype=np.float64), knot_t[0], knot_t[-1])
+    idx = np.clip(np.searchsorted(knot_t, query), 1, max(n - 1, 1)) - 1  # scipy interp1d's segment choice
+    nxt = np.minimum(idx + 1, n - 1)
+    span = knot_t[nxt] - knot_t[idx]
+    span_safe = np.where(span > 0, span, np.inf)  # a repeated knot contributes nothing
+    heading = np.unwrap(knots[..., 2], axis=-1)
+    out = np.empty((knots.shape[0], len(query), 3))
+    for c, values in enumerate((knots[..., 0], knots[..., 1], heading)):  # scipy interp1d's arithmetic
+        out[..., c] = (values[:, nxt] - values[:, idx]) / span_safe * (query - knot_t[idx]) + values[:, idx]
+    out[..., 2] = wrap_angle(out[..., 2])
+    return out[0] if single else out
+
+
+def jerk_regularizer_matrix(m: int, kind: str = "devkit") -> np.ndarray:
+    """(m - 2, m) regulariser R of the velocity fit, unknowns (v0, a_0 .. a_{m-2}) for m displacements.
+
+    ``"difference"``: row i is a_{i+1} - a_i. ``"devkit"``: the devkit's matrix, whose second band write
+    erases the first except in the last row: row i < m - 3 is -a_i, the last row a_{m-2} - a_{m-3}.
+    """
+    n = m - 2
+    band = np.zeros((n, m))
+    if n <= 0:
+        return band
+    rows = np.arange(n)
+    if kind == "difference":
+        band[rows, rows + 1] = -1.0
+        band[rows, rows + 2] = 1.0
+    elif kind == "devkit":
+        band[rows, rows + 1] = -1.0
+        band[n - 1, m - 1] = 1.0
+    else:
+        raise ValueError(f"jerk_regularizer: expected one of {JERK_REGULARIZERS}, got {kind!r}")
+    return band
 
 
 def fit_velocity_curvature_profiles(poses, dt: float, config: LQRConfig = LQRConfig()):
     """Least-squares velocity and curvature profiles of pose sequences (the tracker's reference).
 
-    Model: displacement k = (v0 + dt * sum_{j<k} a_j) * dt * (cos h_k, sin h_k) with a jerk penalty on
-    a_{j+1} - a_j; heading change k = v_k * dt * (kappa0 + dt * sum_{j<k} kr_j) with a curvature-rate
-    penalty (and a tiny one on kappa0 so a standing start stays well posed).
+    Model: displacement k = (v0 + dt * sum_{j<k} a_j) * dt * (cos h_k, sin h_k) with the penalty
+    ``config.jerk_penalty`` x |R a|^2 (R: :func:`jerk_regularizer_matrix`); heading change k =
+    v_k * dt * (kappa0 + dt * sum_{j<k} kr_j) with a curvature-rate penalty (and a tiny one on kappa0 so a
+    standing start stays well posed).
 
     Args:
         poses: (P, N, 3) poses at ``dt``.
@@ -129,9 +224,7 @@ def fit_velocity_curvature_profiles(poses, dt: float, config: LQRConfig = LQRCon
     lower = np.tri(m, m, dtype=np.float64)  # [k, j] = 1 for j <= k
     coef = np.concatenate([np.full((m, 1), dt), np.full((m, m - 1), dt * dt)], axis=1) * lower
     along = np.cos(poses[:, :-1, 2]) * dxy[..., 0] + np.sin(poses[:, :-1, 2]) * dxy[..., 1]  # (P, m)
-    band = np.zeros((m - 2, m))
-    band[np.arange(m - 2), np.arange(1, m - 1)] = -1.0
-    band[np.arange(m - 2), np.arange(2, m)] = 1.0
+    band = jerk_regularizer_matrix(m, config.jerk_regularizer)
     normal = coef.T @ coef + config.jerk_penalty * band.T @ band
     sol = np.linalg.solve(normal, (along @ coef).T).T
     accel = sol[:, 1:]
@@ -156,22 +249,41 @@ def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.einsum("pij,pj->pi", np.linalg.pinv(a), b)
 
 
-def _lqr_commands(states, reference, step, velocity_profile, curvature_profile, dt, wheelbase, cfg: LQRConfig):
-    """Acceleration and steering-rate commands (P,) for the current states (P, 11) at iteration ``step``."""
-    p = len(states)
+def _exclusive_cumsum(x: np.ndarray) -> np.ndarray:
+    """(P, H) -> (P, H) sums of the entries before each column (0 for the first)."""
+    out = np.zeros_like(x)
+    np.cumsum(x[:, :-1], axis=1, out=out[:, 1:])
+    return out
+
+
+def _tracker_inputs(reference, velocity_profile, curvature_profile, horizon: int) -> dict:
+    """Per-iteration reference quantities of the LQR, computed once for all steps (S = N - 1 iterations).
+
+    At iteration ``step`` the devkit looks ``horizon`` steps ahead: the reference velocity at
+    min(step + horizon, last) and the curvatures step ... step + horizon - 1, each index capped at that
+    same lookahead index (the last one is repeated near the end of the profile).
+    """
     n_profile = velocity_profile.shape[1]
-    ref_idx = min(step + cfg.tracking_horizon, n_profile - 1)
-    ref_velocity = velocity_profile[:, ref_idx]
+    steps = np.arange(n_profile)
+    ref_idx = np.minimum(steps + horizon, n_profile - 1)  # (S,)
+    window = np.minimum(steps[:, None] + np.arange(horizon)[None], ref_idx[:, None])  # (S, horizon)
+    heading = reference[:, :n_profile, 2]
+    return {"ref_velocity": velocity_profile[:, ref_idx], "curvature": curvature_profile[:, window],
+            "x": reference[:, :n_profile, 0], "y": reference[:, :n_profile, 1], "heading": heading,
+            "sin": np.sin(heading), "cos": np.cos(heading)}
+
+
+def _lqr_commands(states, pre: dict, step: int, dt, wheelbase, cfg: LQRConfig):
+    """Acceleration and steering-rate commands (P,) for the current states (P, 11) at iteration ``step``
+    (``pre`` from :func:`_tracker_inputs`)."""
+    p = len(states)
+    ref_velocity = pre["ref_velocity"][:, step]
     horizon = cfg.tracking_horizon
-    curv = np.empty((p, horizon))
-    length = ref_idx - step
-    curv[:, :length] = curvature_profile[:, step:ref_idx]
-    curv[:, length:] = curvature_profile[:, ref_idx, None]
+    curv = pre["curvature"][:, step]  # (P, horizon)
     # Errors in the frame of the reference pose at this iteration.
-    ref = reference[:, step]
-    ex, ey = states[:, X] - ref[:, 0], states[:, Y] - ref[:, 1]
-    lateral = -ex * np.sin(ref[:, 2]) + ey * np.cos(ref[:, 2])
-    heading_err = wrap_angle(states[:, HEADING] - ref[:, 2])
+    ex, ey = states[:, X] - pre["x"][:, step], states[:, Y] - pre["y"][:, step]
+    lateral = -ex * pre["sin"][:, step] + ey * pre["cos"][:, step]
+    heading_err = wrap_angle(states[:, HEADING] - pre["heading"][:, step])
     v0 = states[:, VX]
     stop = (ref_velocity <= cfg.stopping_velocity) & (v0 <= cfg.stopping_velocity)
     # Longitudinal: v_N = v0 + N dt a, one-step LQR towards the lookahead reference velocity.
@@ -179,13 +291,19 @@ def _lqr_commands(states, reference, step, velocity_profile, curvature_profile, 
     accel = -(b_lon * q_lon * (v0 - ref_velocity)) / (b_lon * q_lon * b_lon + cfg.r_longitudinal)
     # Lateral: compose the linear time-varying dynamics over the horizon with the input held constant. Only
     # A x0 + g and B are needed, so the state and input columns are propagated directly.
-    vel = v0[:, None] + dt * accel[:, None] * np.arange(horizon)[None]  # (P, horizon)
-    e0, e1, e2 = lateral, heading_err, states[:, STEER]
-    b0, b1, b2 = np.zeros(p), np.zeros(p), np.zeros(p)
-    for k in range(horizon):
-        vdt = vel[:, k] * dt
-        e0, e1 = e0 + vdt * e1, e1 + vdt / wheelbase * e2 - vdt * curv[:, k]
-        b0, b1, b2 = b0 + vdt * b1, b1 + vdt / wheelbase * b2, b2 + dt
+    # Step k: e0 += vdt_k e1; e1 += vdt_k (e2 / L - curv_k); e2 held. Input column: b2 = k dt before step k,
+    # b1 += vdt_k b2 / L, b0 += vdt_k b1. Both recursions are prefix sums over the horizon, so they are
+    # evaluated with cumulative sums instead of a loop (same values up to summation order).
+    vdt = (v0[:, None] + dt * accel[:, None] * np.arange(horizon)[None]) * dt  # (P, horizon)
+    e2 = states[:, STEER]
+    turn = vdt * (e2[:, None] / wheelbase - curv)  # heading-error increments
+    e1_before = heading_err[:, None] + _exclusive_cumsum(turn)  # e1 entering each step
+    e0 = lateral + (vdt * e1_before).sum(-1)
+    e1 = heading_err + turn.sum(-1)
+    b1_steps = vdt * (np.arange(horizon) * dt / wheelbase)[None]
+    b0 = (vdt * _exclusive_cumsum(b1_steps)).sum(-1)
+    b1 = b1_steps.sum(-1)
+    b2 = np.full(p, horizon * dt)
     e1, e2 = np.arctan2(np.sin(e1), np.cos(e1)), np.arctan2(np.sin(e2), np.cos(e2))  # the devkit wraps both
     q0, q1, q2 = cfg.q_lateral
     steer_rate = -(b0 * q0 * e0 + b1 * q1 * e1 + b2 * q2 * e2) / (b0 * q0 * b0 + b1 * q1 * b1 + b2 * q2 * b2
@@ -236,9 +354,9 @@ def simulate(reference, start: np.ndarray, ego_parameters: EgoParameters = EgoPa
     states = np.empty((p, n, STATE_SIZE))
     states[:, 0] = start
     wheelbase = ego_parameters.wheelbase
+    pre = _tracker_inputs(reference, velocity, curvature, lqr.tracking_horizon)
     for step in range(1, n):
-        accel, steer_rate = _lqr_commands(states[:, step - 1], reference, step - 1, velocity, curvature, dt,
-                                          wheelbase, lqr)
+        accel, steer_rate = _lqr_commands(states[:, step - 1], pre, step - 1, dt, wheelbase, lqr)
         states[:, step] = _bicycle_step(states[:, step - 1], accel, steer_rate, dt, wheelbase, bicycle)
     return states
 
@@ -246,5 +364,6 @@ def simulate(reference, start: np.ndarray, ego_parameters: EgoParameters = EgoPa
 def simulate_plans(plans, ego: EgoState, ego_parameters: EgoParameters = EgoParameters(), dt: float = 0.1,
                    num_steps: int = 41, lqr: LQRConfig = LQRConfig(), bicycle: BicycleConfig = BicycleConfig()):
     """Plans (P, 8, 3) at 0.5 s in the ego frame -> simulated states (P, num_steps, 11) (steps 1 and 2 above)."""
-    reference = interpolate_plan(plans, dt=dt, num_steps=num_steps)
+    # ego.time_us reproduces the devkit's integer-microsecond sample times, as score_plans does.
+    reference = interpolate_plan(plans, dt=dt, num_steps=num_steps, time_us=getattr(ego, "time_us", None))
     return simulate(reference, initial_state(ego, ego_parameters), ego_parameters, dt, lqr, bicycle)

@@ -50,6 +50,16 @@ class EgoState:
     steering_angle: float = 0.0  # rad
     # Past poses at 2 Hz ending with t0 (t = -1.5, -1.0, -0.5, 0.0 s), (4, 3); used by history comfort (HC).
     history_poses: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    # Optional logged dynamics (the devkit's ego state at t0). None = the bicycle model's vx tan(steer) / L.
+    yaw_rate: float | None = None  # rad/s
+    yaw_acceleration: float = 0.0  # rad/s^2
+    steering_rate: float = 0.0  # rad/s
+    # Optional logged ego states at the times of ``history_poses`` (K, 11) in the scorer's state layout
+    # (x, y, heading, vx, vy, ax, ay, steering, steering rate, yaw rate, yaw acceleration); HC then pads with
+    # the devkit's interpolation of them instead of dynamics re-estimated from the poses.
+    history_states: np.ndarray | None = None
+    # Optional t0 timestamp (microseconds): the scorer then reproduces the devkit's integer-microsecond times.
+    time_us: int | None = None
 
 
 @dataclass
@@ -102,6 +112,12 @@ class Route:
     # The reference planner's plan (PDM-Closed's role; in the sim: the expert for this intent), (8, 3) poses
     # at 0.5 s in the ego frame. EP is normalised by its progress.
     reference_plan: np.ndarray | None = None
+    # PDM-Closed's trajectory at its own sampling, (N, 4) rows (t, x, y, heading), t = 0 first (the devkit
+    # samples it at 0.1 s); takes precedence over ``reference_plan``.
+    reference_trajectory: np.ndarray | None = None
+    # The red-light lane set (the devkit's route_lane_dict: every lane of the route roadblocks); a light counts
+    # only on these lanes. None = ``lane_ids``.
+    tl_lane_ids: list[str] | None = None
 
 
 @dataclass
@@ -118,6 +134,9 @@ class SceneGeometry:
     ego_parameters: EgoParameters = field(default_factory=EgoParameters)
     dt: float = 0.1
     num_steps: int = 41
+    # Optional v2 observation (navsim main builds it from the 9 keyframes of its 4 s horizon, v1.1 from 11);
+    # None = ``objects`` for both versions.
+    objects_v2: list[ObjectTrack] | None = None
 
     # -- serialisation -------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -137,11 +156,14 @@ class SceneGeometry:
                 acceleration=tuple(ego["acceleration"]),
                 steering_angle=float(ego["steering_angle"]),
                 history_poses=_arr(ego["history_poses"]),
+                yaw_rate=None if ego.get("yaw_rate") is None else float(ego["yaw_rate"]),
+                yaw_acceleration=float(ego.get("yaw_acceleration") or 0.0),
+                steering_rate=float(ego.get("steering_rate") or 0.0),
+                history_states=None if ego.get("history_states") is None else _arr(ego["history_states"]),
+                time_us=None if ego.get("time_us") is None else int(ego["time_us"]),
             ),
-            objects=[
-                ObjectTrack(o["track_id"], o["category"], tuple(o["size"]), _arr(o["poses"]), _arr(o["velocities"]))
-                for o in d["objects"]
-            ],
+            objects=_objects(d["objects"]),
+            objects_v2=None if d.get("objects_v2") is None else _objects(d["objects_v2"]),
             areas=[MapArea(a["area_id"], a["area_type"], _arr(a["polygon"])) for a in d["areas"]],
             lanes=[
                 Lane(ln["lane_id"], ln["area_id"], _arr(ln["polygon"]), _arr(ln["centerline"]),
@@ -151,7 +173,9 @@ class SceneGeometry:
             traffic_lights=[TrafficLight(t["lane_id"], np.asarray(t["is_red"], dtype=bool)) for t in d["traffic_lights"]],
             routes={
                 k: Route(list(r["area_ids"]), list(r["lane_ids"]), _arr(r["centerline"]),
-                         None if r.get("reference_plan") is None else _arr(r["reference_plan"]))
+                         None if r.get("reference_plan") is None else _arr(r["reference_plan"]),
+                         None if r.get("reference_trajectory") is None else _arr(r["reference_trajectory"]),
+                         None if r.get("tl_lane_ids") is None else [str(v) for v in r["tl_lane_ids"]])
                 for k, r in d["routes"].items()
             },
             ego_parameters=EgoParameters(**d.get("ego_parameters", {})),
@@ -162,6 +186,11 @@ class SceneGeometry:
     @classmethod
     def from_json(cls, s: str) -> "SceneGeometry":
         return cls.from_dict(json.loads(s))
+
+
+def _objects(items) -> list[ObjectTrack]:
+    return [ObjectTrack(o["track_id"], o["category"], tuple(o["size"]), _arr(o["poses"]), _arr(o["velocities"]))
+            for o in items]
 
 
 def _arr(x) -> np.ndarray:
