@@ -225,3 +225,24 @@ def test_cli_takes_the_pipeline_folders_planning_settings(tmp_path, data_path):
     assert [int(r["selected_index"]) for r in rows] == [medoid_index(t) for t in out.trajectories]
     assert main(args + ["--num-trajectories", "1", "--output", str(tmp_path / "one")]) == 0  # the flag wins
     assert json.loads((tmp_path / "one" / "summary.json").read_text())["methods"]["vega"]["num_trajectories"] == 1
+
+
+def test_a_batch_plans_with_the_noise_of_its_index_whoever_runs_it(examples):
+    """Sharded / resumed runs evaluate batch i alone: its noise must be what one pass gives batch i."""
+    import torch
+
+    from vega_hf.eval.runner import evaluate_batch, summarise
+
+    class NoisyPipe:  # plans = noise from the generator, so a wrong seed changes the rows
+        def __call__(self, images, instruction, num_trajectories, generator, **kw):
+            noise = torch.randn(len(images), num_trajectories, 8, 3, generator=generator).numpy()
+            return SimpleNamespace(trajectories=np.cumsum(np.abs(noise), axis=2), selected_index=None)
+
+    def methods():
+        planner = PipelinePlanner(NoisyPipe(), seed=3)  # shared by both methods, as the CLI builds them
+        return [Method("vega", planner, "given", 2), Method("vega_default", planner, "default", 2)]
+
+    config = EvalConfig(batch_size=1, progress=False)
+    whole = evaluate(examples, methods(), config)
+    alone = [evaluate_batch([examples[i]], methods(), config, index=i) for i in (2, 0, 1)]  # any order, fresh
+    assert rows_to_csv(summarise(methods(), alone, config).rows) == rows_to_csv(whole.rows)

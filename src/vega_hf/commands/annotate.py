@@ -6,6 +6,12 @@
 ``--split`` is a NAVSIM split (navtrain, navtest, navmini: their scene filter comes from ``--scene-filter`` or
 ``R/scene_filters/<split>.yaml``) or an OpenScene data split (trainval, test, mini: every scene).
 Both write the JSONL format of :mod:`vega_hf.data.annotations`; counts of skipped scenes are printed.
+
+Scale-out (``--ray-address auto --num-workers 8``): rule-based shards the log files over Ray workers, VLM sends
+each batch of scenes to one of ``--num-workers`` actors, each holding one model (``--gpus-per-worker`` GPUs;
+default one when the cluster has GPUs). Results come back in input order and only this process writes the
+output, so the file is byte for byte the single-process one. The data root (and a local ``--model`` folder)
+must be readable at the same path on every node. Without ``--ray-address`` Ray is never imported.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import numpy as np
 from vega_hf.data import instructions
 from vega_hf.data.annotations import AnnotationRecord, token_seed
 from vega_hf.data.navsim import BUILDER_CAMERA_FRAMES, SPLITS, NavsimReader, split_paths
+from vega_hf.commands.ray_options import add_ray_arguments, gpus_per_worker, ray_workers
 from vega_hf.data.openscene_format import atomic_write_bytes
 
 RULE_ANNOTATOR = {"name": "rule_based", "version": str(getattr(instructions, "ANNOTATOR_VERSION", "1"))}
@@ -31,6 +38,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output JSONL")
     p.add_argument("--max-scenes", type=int, default=None, help="stop after this many scenes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_ray_arguments(p)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rb.add_argument("--seed", type=int, default=0, help="paraphrase seed (per token, order independent)")
     vlm = sub.add_parser("vlm", help="the paper's two-stage VLM pipeline (resumable)")
     _common(vlm)
+    vlm.add_argument("--gpus-per-worker", type=float, default=None, metavar="G",
+                     help="GPUs each Ray VLM actor reserves (default: 1 when the cluster has GPUs, else 0; "
+                          "2 or more for a model that needs several, placed with --device-map auto)")
     from vega_hf.data.vlm_annotate import DEFAULT_IMAGE_SIZE, DEFAULT_MODEL
 
     vlm.add_argument("--model", default=DEFAULT_MODEL, help="image-text-to-text model id or local folder")
@@ -47,7 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     vlm.add_argument("--batch-size", type=int, default=4)
     vlm.add_argument("--image-size", default="x".join(map(str, DEFAULT_IMAGE_SIZE)), help="WxH shown to the VLM")
     vlm.add_argument("--dtype", default="auto", help="auto, bfloat16, float16 or float32")
-    vlm.add_argument("--device-map", default=None, help='e.g. "auto" to spread a large model over GPUs')
+    vlm.add_argument("--device-map", default=None, help='e.g. "auto" to spread a large model over GPUs '
+                     '(on Ray: default "auto" when a worker has GPUs)')
+    rb.add_argument("--logs-per-shard", type=int, default=1, help="log files per Ray task (with --ray-address)")
 
 
 def _reader(args, camera_frames) -> NavsimReader:
@@ -74,11 +87,20 @@ def rule_based_record(scene, seed: int = 0) -> AnnotationRecord:
 def run_rule_based(args) -> int:
     from tqdm.auto import tqdm
 
+    workers = ray_workers(args)
     reader = _reader(args, BUILDER_CAMERA_FRAMES)
-    lines = [rule_based_record(s, args.seed).to_json() + "\n"
-             for s in tqdm(reader, desc="rule-based annotation", unit="scene", disable=args.no_progress)]
+    if args.ray_address is None:
+        lines = [rule_based_record(s, args.seed).to_json() + "\n"
+                 for s in tqdm(reader, desc="rule-based annotation", unit="scene", disable=args.no_progress)]
+        summary = reader.stats.summary()
+    else:
+        from vega_hf.commands.annotate_ray import rule_based_lines_on_ray
+
+        lines, stats = rule_based_lines_on_ray(reader, args.seed, args.ray_address, workers, args.logs_per_shard,
+                                               progress=not args.no_progress)
+        summary = stats.summary()
     atomic_write_bytes(args.out, "".join(lines).encode("utf-8"))  # whole file or nothing
-    print(f"wrote {len(lines)} annotations to {args.out}; scan: {reader.stats.summary()}")
+    print(f"wrote {len(lines)} annotations to {args.out}; scan: {summary}")
     return 0
 
 
@@ -95,15 +117,24 @@ def run_vlm(args) -> int:
 
     from vega_hf.data.vlm_annotate import VLM_CAMERA_FRAMES, VLMAnnotator, VLMScene, annotate_scenes, load_vlm
 
+    workers = ray_workers(args)
     size = _parse_size(args.image_size)
     dtype = args.dtype if args.dtype == "auto" else getattr(torch, args.dtype, None)
-    if dtype is None:
+    if dtype is None or (dtype != "auto" and not isinstance(dtype, torch.dtype)):
         raise ValueError(f"--dtype must be auto or a torch dtype name, got {args.dtype!r}")
     reader = _reader(args, VLM_CAMERA_FRAMES)
-    model, processor = load_vlm(args.model, dtype=dtype, device_map=args.device_map)
-    annotator = VLMAnnotator(model, processor, model_id=args.model, prompts=args.prompts, image_size=size)
-    counts = annotate_scenes((VLMScene.from_navsim(s) for s in reader), args.out, annotator,
-                             batch_size=args.batch_size, progress=not args.no_progress)
+    scenes = (VLMScene.from_navsim(s) for s in reader)
+    if args.ray_address is None:
+        model, processor = load_vlm(args.model, dtype=dtype, device_map=args.device_map)
+        annotator = VLMAnnotator(model, processor, model_id=args.model, prompts=args.prompts, image_size=size)
+        counts = annotate_scenes(scenes, args.out, annotator, batch_size=args.batch_size,
+                                 progress=not args.no_progress)
+    else:
+        from vega_hf.commands.annotate_ray import vlm_batches_on_ray
+
+        run = vlm_batches_on_ray(args, dtype, size, workers, gpus_per_worker(args))
+        counts = annotate_scenes(scenes, args.out, None, batch_size=args.batch_size,
+                                 progress=not args.no_progress, run_batches=run)
     print(f"{counts}; scan: {reader.stats.summary()}; output: {os.fspath(args.out)}")
     return 0
 

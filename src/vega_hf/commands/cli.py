@@ -18,7 +18,7 @@ import os
 import sys
 from collections.abc import Mapping
 
-# command -> (module, help). Commands with their own sub-commands (sim, annotate, convert) define them in
+# command -> (module, help). Commands with their own sub-commands (sim, annotate, instructscene, convert) define them in
 # their module's add_arguments.
 COMMANDS = {
     "demo": ("vega_hf.commands.demo", "plan held-out sim scenes for several instructions with the embedded model"),
@@ -26,6 +26,9 @@ COMMANDS = {
     "sim": ("vega_hf.commands.sim", "InstructScene-Sim: preview scenes, build or export data"),
     "evaluate": ("vega_hf.commands.evaluate", "plan and score a dataset split (PDMS / EPDMS, instruction following)"),
     "annotate": ("vega_hf.commands.annotate", "annotate NAVSIM scenes with instructions (rule-based or VLM)"),
+    "instructscene": ("vega_hf.commands.instructscene", "build InstructScene (NAVSIM scenes + instructions) as "
+                      "Parquet shards, resumable, optionally on Ray"),
+    "serve": ("vega_hf.commands.serve", "a Gradio web demo: plan sim scenes or uploaded frames, compare instructions"),
     "convert": ("vega_hf.commands.convert", "convert BAGEL-7B-MoT or Vega release checkpoints"),
 }
 

@@ -9,6 +9,13 @@ PDM scorer (an oracle that reads the scene geometry; reported as best-of-N).
 
 ``--dataset`` is ``sim`` (InstructScene-Sim, generated locally; ``--sim-config`` picks its size) or a local
 folder written by ``datasets.save_to_disk`` / holding data files of the example schema.
+
+Resumable: each finished batch is appended to ``OUTPUT/progress.jsonl``; a run started again with the same
+settings skips the batches there, and the file is removed once ``per_example.csv`` and the summary are written.
+Scale-out: ``--ray-address auto --num-workers 8`` plans the batches on Ray actors (one pipeline per actor, on
+``--gpus-per-worker`` GPUs, default one when the cluster has GPUs); results come back in batch order and the
+noise of a batch depends only on its index, so the outputs equal a single-process run's. The pipeline folder
+must be readable at the same path on every node. Without ``--ray-address`` Ray is never imported.
 """
 
 from __future__ import annotations
@@ -20,8 +27,9 @@ from pathlib import Path
 
 from ..eval.baselines import PipelinePlanner, constant_velocity_planner, expert_planner
 from ..eval.pdm import METRIC_COLUMNS, PDMConfig
-from ..eval.runner import SELECTIONS, EvalConfig, Method, evaluate
+from ..eval.runner import SELECTIONS, EvalConfig, Method, evaluate_resumable
 from ..eval.tables import summary_to_markdown, write_results
+from .ray_options import add_ray_arguments, gpus_per_worker, ray_workers
 
 logger = logging.getLogger(__name__)
 BASELINES = ("expert", "constant_velocity", "default_instruction")
@@ -48,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"))
     parser.add_argument("--output", default="outputs/evaluate", help="folder for per_example.csv / summary.*")
     parser.add_argument("--no-progress", action="store_true")
+    add_ray_arguments(parser, gpus=True)
+
+PROGRESS_FILE = "progress.jsonl"
 
 
 def load_examples(dataset: str, split: str, sim_config: str = "small", max_examples: int | None = None):
@@ -109,11 +120,49 @@ def _load_pipeline(path: str, device: str | None, dtype: str):
     return pipe.to(device)
 
 
+class _FolderSettings:
+    """A pipeline folder's planning settings without its weights (the Ray driver plans nothing itself)."""
+
+    def __init__(self, path: str):
+        import json
+
+        from ..pipelines.vega.input_checks import PAPER_SAMPLING
+
+        index, scheduler = Path(path) / "model_index.json", Path(path) / "scheduler" / "scheduler_config.json"
+        if not index.is_file():
+            raise ValueError(f"--pipeline: {path!r} is not a VegaPipeline folder (no model_index.json)")
+        shift = json.loads(scheduler.read_text()).get("shift") if scheduler.is_file() else None
+        base = {**PAPER_SAMPLING, **({"timestep_shift": float(shift)} if shift is not None else {})}
+        self.sampling_defaults = {**base, **(json.loads(index.read_text()).get("sampling") or {})}
+
+    def set_progress_bar_config(self, **kwargs):
+        pass
+
+
+def _eval_config(args) -> EvalConfig:
+    return EvalConfig(select=args.select, select_metric=args.select_metric, batch_size=args.batch_size,
+                      pdm=PDMConfig(missing_ec=args.missing_ec), progress=not args.no_progress)
+
+
+def fingerprint(args, num_examples: int) -> dict:
+    """The settings that decide the rows: a progress file of other settings is refused, never mixed in."""
+    return {"dataset": args.dataset, "split": args.split, "sim_config": args.sim_config, "pipeline":
+            args.pipeline, "examples": num_examples, "num_trajectories": args.num_trajectories, "select":
+            args.select, "select_metric": args.select_metric, "baselines": args.baselines, "missing_ec":
+            args.missing_ec, "batch_size": args.batch_size, "seed": args.seed, "dtype": args.dtype}
+
+
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    workers = ray_workers(args)
     if args.num_trajectories is not None and args.num_trajectories < 1:
         raise ValueError(f"--num-trajectories: expected >= 1, got {args.num_trajectories}")
-    pipe = _load_pipeline(args.pipeline, args.device, args.dtype) if args.pipeline else None
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size: expected >= 1, got {args.batch_size}")
+    if args.ray_address is not None and args.pipeline:
+        pipe = _FolderSettings(args.pipeline)  # the workers load the weights; here only its settings are read
+    else:
+        pipe = _load_pipeline(args.pipeline, args.device, args.dtype) if args.pipeline else None
     if args.num_trajectories is None:  # the folder's planning setting (e.g. N plans and a consensus choice)
         args.num_trajectories = pipe.sampling_defaults["num_trajectories"] if pipe is not None else 1
     if pipe is not None and args.no_progress:
@@ -122,16 +171,25 @@ def main(args) -> int:
     if not methods:
         raise ValueError("nothing to evaluate: give --pipeline or at least one of --baselines")
     examples = load_examples(args.dataset, args.split, args.sim_config, args.max_examples)
-    config = EvalConfig(select=args.select, select_metric=args.select_metric, batch_size=args.batch_size,
-                        pdm=PDMConfig(missing_ec=args.missing_ec), progress=not args.no_progress)
+    config = _eval_config(args)
+    progress = Path(args.output) / PROGRESS_FILE
+    run_batches = None
+    if args.ray_address is not None:
+        from .evaluate_ray import batches_on_ray
+
+        gpus = gpus_per_worker(args) if pipe is not None else 0.0
+        if pipe is not None and args.device is None and gpus == 0:
+            args.device = "cpu"  # CPU actors on a cluster that also has GPUs: do not take one unreserved
+        run_batches = batches_on_ray(args, examples, workers, gpus)
     start = time.perf_counter()
-    result = evaluate(examples, methods, config)
+    result = evaluate_resumable(examples, methods, config, progress, fingerprint(args, len(examples)), run_batches)
     meta = {"dataset": args.dataset, "split": args.split, "sim_config": args.sim_config if args.dataset == "sim"
             else None, "pipeline": args.pipeline, "examples": len(examples), "num_trajectories":
             args.num_trajectories, "select": args.select, "sampling": None if pipe is None else
             {**pipe.sampling_defaults, "num_trajectories": args.num_trajectories},
             "seconds": round(time.perf_counter() - start, 1)}
     paths = write_results(args.output, result.rows, result.summary, meta)
+    progress.unlink()  # the results are in place: a later run starts afresh
     print(summary_to_markdown(result.summary, meta))
     print(f"wrote {paths['csv']}, {paths['json']}, {paths['markdown']}")
     return 0

@@ -196,7 +196,13 @@ class AnnotationWriter:
             f.truncate(keep)
 
     def write(self, record: AnnotationRecord) -> None:
-        line = (record.to_json() + "\n").encode("utf-8")
+        self.write_line(record.to_json())
+
+    def write_line(self, text: str) -> None:
+        """Append one line (``text`` must hold no newline) in one ``os.write``; other JSONL files use it too."""
+        if "\n" in text:
+            raise ValueError("write_line: text must be a single line")
+        line = (text + "\n").encode("utf-8")
         written = os.write(self._fd, line)
         if written != len(line):  # pragma: no cover - regular files write whole buffers
             raise OSError(f"short write to {self.path}: {written} of {len(line)} bytes")

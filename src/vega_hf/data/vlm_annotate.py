@@ -240,46 +240,75 @@ class VLMAnnotator:
         return records
 
 
-def annotate_scenes(scenes: Iterable[VLMScene], out_path, annotator: VLMAnnotator, *, batch_size: int = 4,
+class VLMWorker:
+    """One loaded VLM and its annotator, built once per process (a Ray actor: one model per GPU or GPU group).
+
+    ``run(batch)`` annotates one batch of :class:`VLMScene` (:meth:`VLMAnnotator.annotate_batch`).
+    """
+
+    def __init__(self, model_id: str, dtype="auto", device_map=None, prompts: str = "vlm_v1",
+                 image_size=DEFAULT_IMAGE_SIZE):
+        model, processor = load_vlm(model_id, dtype=dtype, device_map=device_map)
+        self.annotator = VLMAnnotator(model, processor, model_id=model_id, prompts=prompts, image_size=image_size)
+
+    def run(self, batch: list[VLMScene]) -> list[AnnotationRecord]:
+        return self.annotator.annotate_batch(batch)
+
+
+def pending_batches(scenes: Iterable[VLMScene], done: set, batch_size: int, counts: dict):
+    """Batches of the scenes whose token is neither in ``done`` nor already batched, in input order.
+
+    Repeats are counted in ``counts["skipped_existing"]``. The batches depend only on the input order and on
+    ``done``, never on how they are run, so a sharded run annotates exactly the batches a single process would.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    seen = set(done)
+    batch: list[VLMScene] = []
+    for scene in scenes:
+        if scene.token in seen:
+            counts["skipped_existing"] += 1
+            continue
+        seen.add(scene.token)
+        batch.append(scene)
+        if len(batch) == batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def annotate_scenes(scenes: Iterable[VLMScene], out_path, annotator: VLMAnnotator | None, *, batch_size: int = 4,
                     on_batch_end: Callable[[int, list[AnnotationRecord]], None] | None = None,
-                    progress: bool = True, total: int | None = None) -> dict:
+                    progress: bool = True, total: int | None = None,
+                    run_batches: Callable[[Iterable[list[VLMScene]]], Iterable[list[AnnotationRecord]]] | None = None,
+                    ) -> dict:
     """Annotate ``scenes`` into the JSONL ``out_path``, skipping tokens it already holds.
 
     Each finished batch is appended line by line (atomic appends) and fsynced before ``on_batch_end(i,
-    records)`` runs, so an interruption at any point loses at most the batch in flight. Returns counts
-    {"skipped_existing", "annotated", "empty"}.
+    records)`` runs, so an interruption at any point loses at most the batches in flight. ``run_batches``
+    maps the batches to their records in the same order (default: ``annotator.annotate_batch`` here; the Ray
+    path passes :func:`vega_hf.distributed.ray_pool.ordered_map` over :class:`VLMWorker` actors), so the file
+    is the same either way. Returns counts {"skipped_existing", "annotated", "empty"}.
     """
     from tqdm.auto import tqdm
 
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if run_batches is None:
+        if annotator is None:
+            raise ValueError("annotate_scenes: give an annotator or run_batches")
+        run_batches = lambda batches: (annotator.annotate_batch(b) for b in batches)  # noqa: E731
     done = set(annotated_tokens(out_path))
     counts = {"skipped_existing": 0, "annotated": 0, "empty": 0}
     bar = tqdm(total=total, desc="VLM annotation", unit="scene", disable=not progress)
-    batch: list[VLMScene] = []
-    n_batches = 0
     with AnnotationWriter(out_path) as writer:
-        def flush():
-            nonlocal n_batches
-            records = annotator.annotate_batch(batch)
+        for n_batch, records in enumerate(run_batches(pending_batches(scenes, done, batch_size, counts))):
             writer.write_many(records)
-            done.update(r.token for r in records)
             counts["annotated"] += len(records)
             counts["empty"] += sum(1 for r in records if "vlm" not in r.instructions)
             bar.update(len(records))
-            batch.clear()
             if on_batch_end is not None:
-                on_batch_end(n_batches, records)
-            n_batches += 1
-
-        for scene in scenes:
-            if scene.token in done or any(s.token == scene.token for s in batch):
-                counts["skipped_existing"] += 1
-                continue
-            batch.append(scene)
-            if len(batch) == batch_size:
-                flush()
-        if batch:
-            flush()
+                on_batch_end(n_batch, records)
     bar.close()
     return counts

@@ -192,6 +192,85 @@ def _summarise(method: Method, rows: list[dict], plans: np.ndarray, config: Eval
     }
 
 
+@dataclass
+class BatchResult:
+    """One batch of examples planned and scored by every method (what a worker sends back)."""
+
+    index: int
+    rows: dict[str, list[dict]]  # method name -> one row per example of the batch
+    plans: dict[str, np.ndarray]  # method name -> (B, 8, 3) chosen plans
+
+
+def _plain(value):
+    """numpy scalars -> Python numbers, so a row reads back from JSON (a resumed run) exactly as it was made."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def seek_planners(methods: Sequence[Method], batch_index: int) -> None:
+    """Put each planner's call counter where a single pass over the batches would have it at ``batch_index``.
+
+    :class:`~vega_hf.eval.baselines.PipelinePlanner` seeds call ``k`` with ``seed + k`` (``_calls``) and is
+    called once per method that uses it per batch; setting the counter from the batch index makes a batch's
+    noise depend on its position in the split only, not on which worker runs it or on what ran before.
+    """
+    uses: dict[int, int] = {}
+    for m in methods:
+        uses[id(m.plan_fn)] = uses.get(id(m.plan_fn), 0) + 1
+    for m in methods:
+        if hasattr(m.plan_fn, "_calls"):
+            m.plan_fn._calls = batch_index * uses[id(m.plan_fn)]
+
+
+def evaluate_batch(batch: list, methods: Sequence[Method], config: EvalConfig, index: int = 0,
+                   cache: _SceneCache | None = None) -> BatchResult:
+    """Plan and score one batch (the ``index``-th of the split, ``config.batch_size`` examples) by every method."""
+    seek_planners(methods, index)
+    cache = cache if cache is not None else _SceneCache()
+    prims = [cache.get(ex) for ex in batch]
+    picks = []  # per method: (texts, plans (B, N, 8, 3), [(index, selection, pdm row or None)] * B)
+    for method in methods:
+        texts = [ex["instruction"] if method.instructions == "given" else DEFAULT_INSTRUCTION for ex in batch]
+        plans, selected = _normalise_output(method.plan_fn(batch, texts, method.num_trajectories),
+                                            len(batch), method.num_trajectories, method.name)
+        picks.append((texts, plans, [_choose(plans[i], prims[i], None if selected is None else selected[i],
+                                             config) for i in range(len(batch))]))
+    rows = {m.name: [] for m in methods}
+    chosen = {m.name: [] for m in methods}
+    for i, ex in enumerate(batch):
+        # Every method's chosen plan of this example in one scorer call (EP is normalised per plan).
+        todo = [m for m, (_, _, choice) in enumerate(picks) if choice[i][2] is None]
+        if todo and prims[i] is not None:
+            res = score_plans(np.stack([picks[m][1][i, picks[m][2][i][0]] for m in todo]), prims[i],
+                              config=config.pdm)
+            scored = {m: res.row(j) for j, m in enumerate(todo)}
+        else:
+            scored = {}
+        for m, method in enumerate(methods):
+            texts, plans, choice = picks[m]
+            idx, selection, pdm_row = choice[i]
+            pdm_row = pdm_row if pdm_row is not None else scored.get(m)
+            row = _example_row(method, ex, texts[i], plans[i, idx], idx, selection, pdm_row, plans.shape[1])
+            rows[method.name].append({k: _plain(v) for k, v in row.items()})
+            chosen[method.name].append(plans[i, idx])
+    return BatchResult(index, rows, {k: np.stack(v) for k, v in chosen.items()})
+
+
+def summarise(methods: Sequence[Method], results: Iterable[BatchResult], config: EvalConfig) -> EvalResult:
+    """The :class:`EvalResult` of batch results (taken in batch order, whatever order they come in)."""
+    results = sorted(results, key=lambda r: r.index)
+    rows = {m.name: [row for r in results for row in r.rows[m.name]] for m in methods}
+    plans = {m.name: np.concatenate([r.plans[m.name] for r in results]) if results else np.zeros((0, 8, 3))
+             for m in methods}
+    summary = {m.name: _summarise(m, rows[m.name], plans[m.name], config) for m in methods}
+    return EvalResult([r for m in methods for r in rows[m.name]], summary, plans)
+
+
+def _check_methods(methods: Sequence[Method]) -> None:
+    names = [m.name for m in methods]
+    if len(set(names)) != len(names) or not names:
+        raise ValueError(f"methods: expected at least one method with unique names, got {names}")
+
+
 def evaluate(examples: Sequence | Iterable, methods: Sequence[Method], config: EvalConfig = EvalConfig(),
              total: int | None = None) -> EvalResult:
     """Plan, score and summarise every example with every method.
@@ -203,43 +282,107 @@ def evaluate(examples: Sequence | Iterable, methods: Sequence[Method], config: E
     Returns:
         :class:`EvalResult` with per-example rows, a per-method summary and the chosen plans.
     """
-    names = [m.name for m in methods]
-    if len(set(names)) != len(names) or not names:
-        raise ValueError(f"methods: expected at least one method with unique names, got {names}")
+    _check_methods(methods)
     from tqdm.auto import tqdm
 
     cache = _SceneCache()
-    rows = {m.name: [] for m in methods}
-    chosen = {m.name: [] for m in methods}
     total = total if total is not None else (len(examples) if hasattr(examples, "__len__") else None)
     bar = tqdm(total=total, desc="evaluate", unit="ex", disable=not config.progress)
-    for batch in _batches(examples, config.batch_size):
-        prims = [cache.get(ex) for ex in batch]
-        picks = []  # per method: (texts, plans (B, N, 8, 3), [(index, selection, pdm row or None)] * B)
-        for method in methods:
-            texts = [ex["instruction"] if method.instructions == "given" else DEFAULT_INSTRUCTION for ex in batch]
-            plans, selected = _normalise_output(method.plan_fn(batch, texts, method.num_trajectories),
-                                                len(batch), method.num_trajectories, method.name)
-            picks.append((texts, plans, [_choose(plans[i], prims[i], None if selected is None else selected[i],
-                                                 config) for i in range(len(batch))]))
-        for i, ex in enumerate(batch):
-            # Every method's chosen plan of this example in one scorer call (EP is normalised per plan).
-            todo = [m for m, (_, _, choice) in enumerate(picks) if choice[i][2] is None]
-            if todo and prims[i] is not None:
-                res = score_plans(np.stack([picks[m][1][i, picks[m][2][i][0]] for m in todo]), prims[i],
-                                  config=config.pdm)
-                scored = {m: res.row(j) for j, m in enumerate(todo)}
-            else:
-                scored = {}
-            for m, method in enumerate(methods):
-                texts, plans, choice = picks[m]
-                idx, selection, pdm_row = choice[i]
-                pdm_row = pdm_row if pdm_row is not None else scored.get(m)
-                rows[method.name].append(_example_row(method, ex, texts[i], plans[i, idx], idx, selection, pdm_row,
-                                                      plans.shape[1]))
-                chosen[method.name].append(plans[i, idx])
+    results = []
+    for index, batch in enumerate(_batches(examples, config.batch_size)):
+        results.append(evaluate_batch(batch, methods, config, index, cache))
         bar.update(len(batch))
     bar.close()
-    plans_out = {k: np.stack(v) if v else np.zeros((0, 8, 3)) for k, v in chosen.items()}
-    summary = {m.name: _summarise(m, rows[m.name], plans_out[m.name], config) for m in methods}
-    return EvalResult([r for m in methods for r in rows[m.name]], summary, plans_out)
+    return summarise(methods, results, config)
+
+
+# -- resumable runs -------------------------------------------------------------------------------------------
+# The progress file is JSONL: a header line {"fingerprint": {...}} then one line per finished batch
+# {"batch": i, "rows": {method: [row, ...]}, "plans": {method: (B, 8, 3) nested lists}}, each one atomic append
+# (vega_hf.data.annotations.AnnotationWriter). JSON keeps Python floats exactly (repr round trip, NaN included),
+# so a resumed run writes the same CSV as an uninterrupted one.
+
+
+def batch_slices(num_examples: int, batch_size: int) -> list[tuple[int, int]]:
+    """``(start, stop)`` of every batch of a split of ``num_examples``: the unit of work, resume and sharding."""
+    return [(a, min(a + batch_size, num_examples)) for a in range(0, num_examples, batch_size)]
+
+
+def take(examples, start: int, stop: int) -> list:
+    """Examples ``start..stop`` as a list (``datasets.Dataset.select`` decodes only those rows)."""
+    if hasattr(examples, "select"):
+        return list(examples.select(range(start, stop)))
+    return list(examples[start:stop])
+
+
+def _result_to_json(r: BatchResult) -> str:
+    import json
+
+    return json.dumps({"batch": r.index, "rows": r.rows, "plans": {k: v.tolist() for k, v in r.plans.items()}},
+                      separators=(",", ":"), default=_plain)
+
+
+def read_progress(path, fingerprint: dict) -> dict[int, BatchResult]:
+    """Finished batches of an interrupted run at ``path`` ({} when there is none).
+
+    Raises:
+        ValueError: the file was written by a run with other settings (its fingerprint differs).
+    """
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    lines = path.read_bytes().split(b"\n")[:-1]  # an unterminated last line is an interrupted append
+    if not lines:
+        return {}
+    header = json.loads(lines[0])
+    if header.get("fingerprint") != json.loads(json.dumps(fingerprint)):
+        raise ValueError(f"output: {str(path)!r} holds an interrupted run with other settings "
+                         f"({header.get('fingerprint')}); delete it or rerun with those settings")
+    done = {}
+    for raw in lines[1:]:
+        d = json.loads(raw)
+        done.setdefault(int(d["batch"]), BatchResult(int(d["batch"]), d["rows"], {
+            k: np.asarray(v, dtype=np.float64).reshape(-1, 8, 3) for k, v in d["plans"].items()}))
+    return done
+
+
+def evaluate_resumable(examples, methods: Sequence[Method], config: EvalConfig, progress_path, fingerprint: dict,
+                       run_batches: Callable | None = None) -> EvalResult:
+    """:func:`evaluate` that appends each finished batch to ``progress_path`` and skips the batches it holds.
+
+    Args:
+        examples: a ``datasets.Dataset`` or a list of rows.
+        fingerprint: the settings of the run (JSON-able); a progress file of other settings is refused.
+        run_batches: ``[(index, start, stop)] -> iterable of BatchResult`` in the same order (default: here, with
+            ``methods``); the Ray path runs them on workers. ``methods`` is still used for the summary.
+    Returns:
+        The :class:`EvalResult` of every batch, finished now or earlier, in split order.
+    """
+    from tqdm.auto import tqdm
+
+    from ..data.annotations import AnnotationWriter
+
+    _check_methods(methods)
+    done = read_progress(progress_path, fingerprint)
+    todo = [(i, a, b) for i, (a, b) in enumerate(batch_slices(len(examples), config.batch_size)) if i not in done]
+    if run_batches is None:
+        cache = _SceneCache()
+        run_batches = lambda work: (evaluate_batch(take(examples, a, b), methods, config, i, cache)  # noqa: E731
+                                    for i, a, b in work)
+    bar = tqdm(total=len(examples), initial=len(examples) - sum(b - a for _, a, b in todo), desc="evaluate",
+               unit="ex", disable=not config.progress)
+    import json
+
+    with AnnotationWriter(progress_path) as writer:  # cuts a torn last line first
+        if writer.path.stat().st_size == 0:
+            writer.write_line(json.dumps({"fingerprint": fingerprint}, separators=(",", ":")))
+        for result in run_batches(todo):
+            writer.write_line(_result_to_json(result))
+            writer.flush()
+            done[result.index] = result
+            bar.update(sum(len(v) for v in list(result.rows.values())[:1]))
+    bar.close()
+    return summarise(methods, done.values(), config)
