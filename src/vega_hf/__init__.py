@@ -9,7 +9,8 @@ Where things live (one folder per part; each folder's ``__init__`` says what it 
 ``models/vega`` (config, network, attention, embeddings, KV cache, packing, action space), ``pipelines/vega``
 (``VegaPipeline``), ``training``, ``data`` (NAVSIM reading, annotation, ``InstructScene``), ``sim``
 (InstructScene-Sim), ``eval`` (PDM score, metrics, runner; ``eval/navsim``: the devkit agent), ``conversion``,
-``commands`` (the ``vega-hf`` CLI) and ``utils``.
+``commands`` (the ``vega-hf`` CLI), ``serve`` (the ``vega-hf serve`` web demo), ``distributed`` (Ray
+scale-out, imported only with ``--ray-address``) and ``utils``.
 
 Importing :class:`VegaConfig` / :class:`VegaModel` (or anything that uses them) registers them with
 ``AutoConfig`` / ``AutoModel`` (model_type ``"vega"``). When transformers is already imported, importing
