@@ -33,6 +33,7 @@ from diffusers import AutoencoderKL, FlowMatchEulerDiscreteScheduler
 from vega_hf import VegaConfig, VegaModel
 from vega_hf.pipelines.vega.input_checks import check_request
 from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
+from vega_hf.testing_utils import tiny_flux_vae
 from vega_hf.models.vega.image_processing import preprocess_frames
 from vega_hf.models.vega.tokenization import offline_tokenizer
 
@@ -47,10 +48,8 @@ VAES = {"tiny": ((8, 16, 16, 16), 1), "quarter": ((32, 64, 128, 128), 1), "flux"
 def make_vae(vae_kind: str, norm_num_groups: int = 8) -> AutoencoderKL:
     """A FLUX-layout ``AutoencoderKL`` of one of the :data:`VAES` geometries (random weights)."""
     widths, layers = VAES[vae_kind]
-    return AutoencoderKL(in_channels=3, out_channels=3, latent_channels=16, block_out_channels=widths,
-                         down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-                         layers_per_block=layers, norm_num_groups=norm_num_groups, use_quant_conv=False,
-                         use_post_quant_conv=False, scaling_factor=0.3611, shift_factor=0.1159, sample_size=256).eval()
+    return tiny_flux_vae(None, block_out_channels=widths, layers_per_block=layers, norm_num_groups=norm_num_groups,
+                         sample_size=256)
 
 
 def build_pipeline(vae_kind: str, device: str, config: VegaConfig | None = None) -> VegaPipeline:

@@ -18,17 +18,15 @@ PROMPT_TOKENS = 100  # Qwen2.5 tokens of the prompt template + a short instructi
 
 
 def counts():
-    from diffusers import AutoencoderKL
-
+    from vega_hf.testing_utils import tiny_flux_vae
     from vega_hf.training.lora import apply_lora, count_parameters
     from vega_hf.training.config import LoraSection
 
     config = VegaConfig.vega_7b()
     with torch.device("meta"):
         model = VegaModel(config)
-        vae = AutoencoderKL(latent_channels=16, block_out_channels=(128, 256, 512, 512), layers_per_block=2,
-                            down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-                            use_quant_conv=False, use_post_quant_conv=False)
+        vae = tiny_flux_vae(None, block_out_channels=(128, 256, 512, 512), layers_per_block=2,
+                            norm_num_groups=32)  # the FLUX.1 geometry
     params = sum(p.numel() for p in model.parameters())
     buffers = sum(b.numel() for b in model.buffers() if b.dtype.is_floating_point)
     layer = sum(p.numel() for p in model.layers[0].parameters())

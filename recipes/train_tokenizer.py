@@ -7,14 +7,12 @@ prompt template, with the special tokens at ids 0..6 (the layout VegaConfig.smal
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
-import tempfile
 
 from vega_hf.training.assets import instruction_corpus, train_sim_tokenizer
 from vega_hf.training.config import DataSection
 from vega_hf.training.data import load_rows
+from vega_hf.utils.io import atomic_dir
 
 
 def main(argv=None) -> int:
@@ -30,12 +28,8 @@ def main(argv=None) -> int:
     rows = load_rows(data)
     instructions = rows["instruction"]
     tok = train_sim_tokenizer(instructions, args.vocab_size)
-    parent = os.path.dirname(os.path.abspath(args.out))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tokenizer-", dir=parent)
-    tok.save_pretrained(tmp)
-    shutil.rmtree(args.out, ignore_errors=True)
-    os.replace(tmp, args.out)
+    with atomic_dir(args.out) as tmp:  # an older tokenizer folder is replaced whole, or not at all
+        tok.save_pretrained(tmp)
     corpus = instruction_corpus(instructions)
     lengths = [len(tok(t, add_special_tokens=False)["input_ids"]) for t in corpus]
     print(f"trained a {len(tok)}-token BPE on {len(corpus)} texts ({len(set(instructions))} distinct "

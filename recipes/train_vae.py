@@ -9,16 +9,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import shutil
 import sys
-import tempfile
 
 import torch
 
 from vega_hf.training.assets import frame_pool, psnr, train_vae
 from vega_hf.training.config import DataSection
 from vega_hf.training.data import load_rows
+from vega_hf.utils.io import atomic_dir, atomic_write_text
 
 
 def main(argv=None) -> int:
@@ -51,14 +49,9 @@ def main(argv=None) -> int:
               "shift_factor": vae.config.shift_factor, "scaling_factor": vae.config.scaling_factor,
               "parameters": sum(p.numel() for p in vae.parameters()), "history": history,
               "torch_threads": torch.get_num_threads()}
-    parent = os.path.dirname(os.path.abspath(args.out))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".vae-", dir=parent)
-    vae.save_pretrained(tmp)
-    with open(os.path.join(tmp, "training_report.json"), "w", encoding="utf-8") as f:
-        json.dump(report, f, indent=2)
-    shutil.rmtree(args.out, ignore_errors=True)
-    os.replace(tmp, args.out)
+    with atomic_dir(args.out) as tmp:  # an older VAE folder is replaced whole, or not at all
+        vae.save_pretrained(tmp)
+        atomic_write_text(tmp / "training_report.json", json.dumps(report, indent=2))
     print(f"VAE: {report['parameters']:,} parameters, test PSNR {report['test_psnr_db']} dB on "
           f"{len(test)} held-out frames, shift {report['shift_factor']:.4f}, scale {report['scaling_factor']:.4f}; "
           f"wrote {args.out}")

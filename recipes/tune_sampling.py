@@ -16,13 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from vega_hf.utils.io import atomic_write_text
+from vega_hf.utils.io import atomic_dir, atomic_write_text
 from vega_hf.pipelines.vega.input_checks import PAPER_SAMPLING
 
 VALIDATION_SEED_START = 20_000_000
@@ -54,13 +52,8 @@ def validation_split(scenes: int, out: Path, sim_config: str, num_proc: int):
                                num_test_scenes=scenes, test_seed_start=VALIDATION_SEED_START)
     builder.download_and_prepare(num_proc=num_proc)
     ds = builder.as_dataset(split="test")  # the builder's "test" range is moved to the validation seeds
-    tmp = Path(tempfile.mkdtemp(prefix=".validation-", dir=out.parent))
-    try:  # never a half-written split at ``out``
+    with atomic_dir(out) as tmp:  # never a half-written split at ``out``
         ds.save_to_disk(str(tmp))
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return datasets.load_from_disk(str(out))
 
 

@@ -10,6 +10,7 @@ from vega_hf.models.vega.modeling_vega import VegaModel
 from vega_hf.models.vega.packing import pack
 from vega_hf.models.vega.sequence import build_training_sample, select_future_index
 from vega_hf.models.vega.tokenization import SAMPLE_INSTRUCTIONS, offline_tokenizer
+from vega_hf.testing_utils import tiny_flux_vae
 
 INSTRUCTIONS = list(SAMPLE_INSTRUCTIONS)
 
@@ -32,17 +33,9 @@ def tiny_model(seed: int = 0, attn_implementation: str = "eager", **overrides) -
 
 
 def tiny_vae(seed: int = 0):
-    """diffusers AutoencoderKL with the FLUX layout scaled down: 16 latent channels, no quant convs, 8x
-    downsampling (4 blocks), scale / shift of FLUX."""
-    from diffusers import AutoencoderKL
-
-    torch.manual_seed(seed)
-    return AutoencoderKL(
-        in_channels=3, out_channels=3, latent_channels=16, block_out_channels=(8, 16, 16, 16),
-        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-        layers_per_block=1, norm_num_groups=8, use_quant_conv=False, use_post_quant_conv=False,
-        scaling_factor=0.3611, shift_factor=0.1159, sample_size=64,
-    ).eval()
+    """diffusers AutoencoderKL with the FLUX layout scaled down (:func:`vega_hf.testing_utils.tiny_flux_vae`):
+    16 latent channels, no quant convs, 8x downsampling (4 blocks), scale / shift of FLUX."""
+    return tiny_flux_vae(seed)
 
 
 def random_inputs(config: VegaConfig, generator: torch.Generator, frames: int | None = None) -> dict:

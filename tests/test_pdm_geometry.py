@@ -3,8 +3,8 @@
 import numpy as np
 
 from vega_hf.utils.geometry2d import (convex_polygons_intersect_polygon, convex_polygons_overlap, oriented_box_corners,
-                                      points_in_polygon, points_in_polygons, points_in_polygons_banded,
-                                      rectangles_overlap, segment_rectangle_overlap, segments_intersect)
+                                      points_in_polygons, rectangles_overlap, segment_rectangle_overlap,
+                                      segments_intersect)
 
 RNG = np.random.default_rng(0)
 
@@ -21,16 +21,29 @@ def star(n=40, r0=6.0):
     return np.stack([r * np.cos(a), r * np.sin(a)], -1)
 
 
+def plain_even_odd(points, polygon):
+    """Reference: every point against every edge of one polygon (the textbook crossing count)."""
+    px, py = points[..., 0:1], points[..., 1:2]
+    x0, y0 = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = (y0 > py) != (y1 > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+    return np.count_nonzero(crosses & (px < x_at), axis=-1) % 2 == 1
+
+
 def test_banded_point_in_polygons_equals_the_plain_test():
     polys = [star(), star(17, 3.0) + [4.0, 1.0], np.array([[0, 0], [10, 0], [10, 2], [0, 2.0]])]
     pts = RNG.uniform(-8, 12, (20000, 2))
     pts[:40] = np.concatenate(polys)[:40]  # vertices exactly
     pts[40:60, 1] = 2.0  # points on a horizontal edge's line
-    expected = np.stack([points_in_polygon(pts, p) for p in polys], -1)
-    np.testing.assert_array_equal(points_in_polygons_banded(pts, polys), expected)
+    pts[60:62] = np.nan  # outside, as in the plain test
+    expected = np.stack([plain_even_odd(pts, p) for p in polys], -1)
+    assert 0.05 < expected.mean() < 0.95
     np.testing.assert_array_equal(points_in_polygons(pts, polys), expected)
-    assert points_in_polygons_banded(pts.reshape(100, 200, 2), polys).shape == (100, 200, 3)
-    assert points_in_polygons_banded(pts, []).shape == (20000, 0)
+    assert points_in_polygons(pts.reshape(100, 200, 2), polys).shape == (100, 200, 3)
+    assert points_in_polygons(pts, []).shape == (20000, 0)
+    assert points_in_polygons(np.zeros((0, 2)), polys).shape == (0, 3)
 
 
 def test_rectangle_and_bumper_tests_equal_general_sat():
@@ -50,7 +63,7 @@ def test_boxes_against_a_non_convex_polygon():
     c0, c1, c3 = boxes[:, 0], boxes[:, 1], boxes[:, 3]
     samples = (c0[:, None, None] + uu[None, ..., None] * (c1 - c0)[:, None, None]
                + vv[None, ..., None] * (c3 - c0)[:, None, None])
-    sampled = points_in_polygon(samples.reshape(len(boxes), -1, 2), poly).any(-1)
+    sampled = plain_even_odd(samples.reshape(len(boxes), -1, 2), poly).any(-1)
     assert (got | ~sampled).all()  # every sampled hit is found
     inside_box = np.stack([convex_polygons_overlap(boxes, np.repeat(np.repeat(v[None, None], 4, 1), len(boxes), 0))
                            for v in poly], -1).any(-1)

@@ -16,11 +16,41 @@ ABLATION_KEYS = ("planner_expert", "world_model", "history_actions", "interleave
                  "image_timestep_shift", "text_dropout_prob", "vision_dropout_prob", "action_dropout_prob",
                  "action_loss_weight", "image_loss_weight")
 
-# A FLUX-layout AutoencoderKL scaled down (16 latent channels, 8x downsampling, no quant convs).
-TINY_VAE = {"in_channels": 3, "out_channels": 3, "latent_channels": 16, "block_out_channels": [8, 16, 16, 16],
+FLUX_SCALE, FLUX_SHIFT = 0.3611, 0.1159  # FLUX.1's latent scaling / shift factors
+
+
+def tiny_flux_vae_config(block_out_channels=(8, 16, 16, 16), layers_per_block: int = 1, norm_num_groups: int = 8,
+                         sample_size: int = 64, scaling_factor: float = FLUX_SCALE, shift_factor: float = FLUX_SHIFT,
+                         mid_block_add_attention: bool = True, latent_channels: int = 16) -> dict:
+    """``AutoencoderKL`` keyword arguments of a FLUX-layout VAE: 4 encoder / decoder blocks (8x downsampling),
+    16 latent channels, no quant convs. The defaults are the project's tiny test VAE; ``block_out_channels =
+    (128, 256, 512, 512)``, ``layers_per_block = 2``, ``norm_num_groups = 32`` is the FLUX.1 geometry.
+    Lists, not tuples, so the dict is also a JSON ``vae.random`` training override."""
+    widths = [int(c) for c in block_out_channels]
+    if len(widths) != 4:
+        raise ValueError(f"block_out_channels: expected 4 entries (8x downsampling), got {widths}")
+    return {"in_channels": 3, "out_channels": 3, "latent_channels": latent_channels, "block_out_channels": widths,
             "down_block_types": ["DownEncoderBlock2D"] * 4, "up_block_types": ["UpDecoderBlock2D"] * 4,
-            "layers_per_block": 1, "norm_num_groups": 8, "use_quant_conv": False, "use_post_quant_conv": False,
-            "scaling_factor": 0.3611, "shift_factor": 0.1159, "sample_size": 64}
+            "layers_per_block": layers_per_block, "norm_num_groups": norm_num_groups, "use_quant_conv": False,
+            "use_post_quant_conv": False, "mid_block_add_attention": mid_block_add_attention,
+            "scaling_factor": scaling_factor, "shift_factor": shift_factor, "sample_size": sample_size}
+
+
+def tiny_flux_vae(seed: int | None = 0, **config):
+    """A random-weight diffusers ``AutoencoderKL`` of :func:`tiny_flux_vae_config` (``**config``), in eval mode.
+
+    ``seed``: ``torch.manual_seed(seed)`` first (deterministic weights); None draws from the current global RNG
+    (a caller that seeds once and builds several modules in a fixed order)."""
+    import torch
+    from diffusers import AutoencoderKL
+
+    if seed is not None:
+        torch.manual_seed(seed)
+    return AutoencoderKL(**tiny_flux_vae_config(**config)).eval()
+
+
+# The tiny VAE as a training override (``vae.random``): the same model tests/helpers.py builds.
+TINY_VAE = tiny_flux_vae_config()
 
 
 def synthetic_trajectory(speed: float, yaw_rate: float) -> np.ndarray:

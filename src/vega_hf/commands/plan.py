@@ -83,22 +83,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def random_tiny_pipeline(seed: int = 0):
     """A tiny VegaPipeline with random weights (``VegaConfig.tiny()``), built offline in about a second."""
     import torch
-    from diffusers import AutoencoderKL, FlowMatchEulerDiscreteScheduler
+    from diffusers import FlowMatchEulerDiscreteScheduler
 
     from ..models.vega.configuration_vega import VegaConfig
     from ..models.vega.modeling_vega import VegaModel
     from ..pipelines.vega.pipeline_vega import VegaPipeline
     from ..models.vega.tokenization import offline_tokenizer
+    from ..testing_utils import tiny_flux_vae
 
     torch.manual_seed(seed)
     config = VegaConfig.tiny()
     model = VegaModel(config).eval()
-    # FLUX layout scaled down: 16 latent channels, 8x downsampling (4 blocks), no quant convs, FLUX scale/shift.
-    vae = AutoencoderKL(in_channels=3, out_channels=3, latent_channels=config.latent_channels,
-                        block_out_channels=(16, 32, 32, 32), down_block_types=("DownEncoderBlock2D",) * 4,
-                        up_block_types=("UpDecoderBlock2D",) * 4, layers_per_block=1, norm_num_groups=8,
-                        use_quant_conv=False, use_post_quant_conv=False, scaling_factor=0.3611,
-                        shift_factor=0.1159, sample_size=config.vae_image_max_size).eval()
+    # seed=None: the VAE's weights follow the model's from the one seed above (the recorded figures use them).
+    vae = tiny_flux_vae(None, block_out_channels=(16, 32, 32, 32), latent_channels=config.latent_channels,
+                        sample_size=config.vae_image_max_size)
     tokenizer = offline_tokenizer(config.vocab_size)
     return VegaPipeline(model=model, vae=vae, scheduler=FlowMatchEulerDiscreteScheduler(shift=3.0),
                         tokenizer=tokenizer)

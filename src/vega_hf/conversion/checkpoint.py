@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import struct
 import weakref
@@ -26,6 +25,8 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import torch
 from safetensors import SafetensorError, safe_open
+
+from ..utils.io import atomic_open, write_json_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -271,24 +272,21 @@ class ShardedWriter:
         shard = self.shard_of[name]
         if self._file is None:
             header = self._header(shard)
-            self._file = open(self._tmp(shard), "wb")
+            self._shard_stack = ExitStack()  # the shard's atomic_open, closed when its last tensor is written
+            self._file = self._shard_stack.enter_context(atomic_open(self.out_dir / self.file_names[shard], "wb"))
             self._file.write(struct.pack("<Q", len(header)) + header)
         self._file.write(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
         self._next += 1
         if self._next == len(self._order) or self.shard_of[self._order[self._next]] != shard:
-            self._file.close()
             self._file = None
-            os.replace(self._tmp(shard), self.out_dir / self.file_names[shard])
-
-    def _tmp(self, shard: int) -> Path:
-        return self.out_dir / (self.file_names[shard] + ".tmp")
+            self._shard_stack.close()  # success: the shard replaces its final name
 
     def abort(self) -> None:
         """Close and delete a partly written shard (the caller's folder is removed anyway on failure)."""
         if self._file is not None:
-            self._file.close()
             self._file = None
-            self._tmp(self.shard_of[self._order[self._next]]).unlink(missing_ok=True)
+            aborted = RuntimeError("shard aborted")
+            self._shard_stack.__exit__(type(aborted), aborted, None)  # atomic_open removes its temporary
 
     def close(self) -> list[Path]:
         """Check every planned tensor was written; write the index (several shards). Returns the files."""
@@ -300,16 +298,6 @@ class ShardedWriter:
         if len(self.shards) > 1:
             index = {"metadata": {"total_size": self.total_size},
                      "weight_map": {n: self.file_names[self.shard_of[n]] for n in sorted(self.shard_of)}}
-            write_json(self.out_dir / self.index_name, index)
+            write_json_atomic(self.out_dir / self.index_name, index)
             files.append(self.out_dir / self.index_name)
         return files
-
-
-def write_json(path, data) -> None:
-    """Write JSON through a temp file in the same directory (no half-written file on failure)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=2, sort_keys=True)
-        fh.write("\n")
-    os.replace(tmp, path)

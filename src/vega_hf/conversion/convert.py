@@ -30,7 +30,8 @@ from torch import nn
 
 from ..models.vega.embeddings import VegaPositionTable
 from ..models.vega.modeling_vega import VegaModel
-from .checkpoint import LiveBytes, SafetensorsReader, ShardedWriter, check_finite, weight_files, write_json
+from ..utils.io import write_json_atomic
+from .checkpoint import LiveBytes, SafetensorsReader, ShardedWriter, check_finite, weight_files
 from .keys import Plan, apply_transform, build_plan
 from .output import RECORD, atomic_directory, list_files
 from .pipeline_folder import write_pipeline_files
@@ -148,7 +149,7 @@ def convert_release(src, out, layout: str, *, weights: str | None = None, dtype=
             convert_flux_vae(files.vae, tmp / "vae", allow_non_finite=allow_non_finite)
             write_pipeline_files(tmp, config, tokenizer)
             record = _provenance(files, layout, plan, result, seed, out_dtype)
-            write_json(tmp / RECORD, {**record, "files": list_files(tmp)})  # last: it marks a whole output
+            write_json_atomic(tmp / RECORD, {**record, "files": list_files(tmp)})  # last: it marks a whole output
         result.peak_live_bytes = meter.peak
     for name, dev in result.table_deviation.items():
         if dev > TABLE_TOLERANCE:

@@ -14,7 +14,8 @@ What a conversion may delete, and nothing else:
     between its two renames), so it is moved back to ``--out`` instead of deleted.
 
 Folders and files get ordinary permissions (``0o777`` / ``0o666`` less the umask, i.e. 0755 / 0644 under the
-usual umask 022), as ``save_pretrained`` writes them.
+usual umask 022), as ``save_pretrained`` writes them: the folder swap is :func:`vega_hf.utils.io.atomic_dir`,
+which gives everything in the finished folder those modes.
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ import json
 import logging
 import os
 import re
-import secrets
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from ..utils.io import atomic_dir, swap_in
 
 logger = logging.getLogger(__name__)
 RECORD = "conversion.json"  # written last by every conversion; lists the files it wrote (key "files")
@@ -127,7 +129,7 @@ def remove_stale_leftovers(out) -> list[Path]:
             continue
         previous = path / out.name
         if kind == "old" and previous.is_dir() and not out.exists():
-            os.replace(previous, out)
+            swap_in(previous, out)  # `out` is missing: a plain rename
             logger.warning("restored %s from %s: a conversion (process %d, gone) was killed while replacing it",
                            out, path, pid)
         else:
@@ -136,42 +138,6 @@ def remove_stale_leftovers(out) -> list[Path]:
         shutil.rmtree(path, ignore_errors=True)
         done.append(path)
     return done
-
-
-def _new_sibling(out: Path, kind: str) -> Path:
-    """A new empty folder ``.NAME.KIND-PID-XXXX`` beside ``out``; ``os.mkdir`` (not ``mkdtemp``, whose 0700
-    would become the output's mode) so it gets the umask's ordinary permissions."""
-    path = out.parent / f".{out.name}.{kind}-{os.getpid()}-{secrets.token_hex(4)}"
-    path.mkdir()
-    return path
-
-
-# ---------------------------------------------------------------------------------------- permissions
-def _umask() -> int:
-    """The process umask, read without changing it where the OS tells it (Linux); else set and restored."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def set_ordinary_permissions(folder) -> None:
-    """``0o777`` / ``0o666`` less the umask on ``folder``, its sub-folders and files: some writers create
-    private files (``tempfile.mkstemp``: 0600), and an output is meant to be shared like any download."""
-    mask = _umask()
-    folder = Path(folder)
-    os.chmod(folder, 0o777 & ~mask)
-    for root, dirs, files in os.walk(folder):
-        for name in dirs:
-            os.chmod(Path(root) / name, 0o777 & ~mask)
-        for name in files:
-            os.chmod(Path(root) / name, 0o666 & ~mask)
 
 
 # ------------------------------------------------------------------------------------------- the folder
@@ -199,18 +165,6 @@ def atomic_directory(out, overwrite: bool = False) -> Iterator[Path]:
     remove_stale_leftovers(out)  # first: it may move an earlier output back to `out`
     _check_existing(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _new_sibling(out, "partial")
-    try:
+    with atomic_dir(out) as tmp:  # the project's folder swap: same .NAME.partial- / .NAME.old- names as above
         yield tmp
-        set_ordinary_permissions(tmp)
         _check_existing(out, overwrite)  # again: `out` may have appeared or changed while the conversion ran
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        old = _new_sibling(out, "old")
-        os.replace(out, old / out.name)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)

@@ -1,18 +1,15 @@
-"""FLUX autoencoder: BFL ``ae.safetensors`` -> a diffusers ``AutoencoderKL`` folder (own key mapping, offline).
+"""FLUX autoencoder: BFL ``ae.safetensors`` -> a diffusers ``AutoencoderKL`` folder, offline.
 
-BFL layout (the FLUX.1 reference code): ``encoder.down.{i}.block.{j}`` residual blocks (``norm1``, ``conv1``,
-``norm2``, ``conv2``, ``nin_shortcut`` when the width changes), ``encoder.down.{i}.downsample.conv`` on every
-level but the last, ``{encoder,decoder}.mid.{block_1,attn_1,block_2}`` with the attention's ``norm``, ``q``,
-``k``, ``v``, ``proj_out`` as 1x1 convolutions, ``norm_out`` / ``conv_in`` / ``conv_out``; the decoder's
-``decoder.up.{i}`` is indexed by resolution level (0 = full resolution), each with ``layers_per_block + 1``
-blocks and an ``upsample.conv`` on every level but 0.
-
-diffusers names the same weights ``down_blocks.{i}.resnets.{j}`` (``conv_shortcut``), ``downsamplers.0``,
-``mid_block.resnets.{0,1}`` / ``mid_block.attentions.0`` (``group_norm``, ``to_q``, ``to_k``, ``to_v``,
-``to_out.0`` as Linear), ``conv_norm_out``, and numbers the decoder's ``up_blocks`` from the lowest
-resolution: ``up_blocks.k`` = BFL ``up.{levels - 1 - k}``. Both use GroupNorm(32, eps 1e-6), SiLU, nearest
-2x upsampling, an asymmetric (0, 1, 0, 1) pad before the stride-2 downsampling conv, one attention head over
-all pixels, no quant convs, and an encoder that outputs (mean, logvar) with 2 x latent channels.
+The BFL file is the LDM autoencoder layout (``encoder.down.{i}.block.{j}``, ``{encoder,decoder}.mid.{block_1,
+attn_1,block_2}``, ``decoder.up.{i}`` indexed by resolution level, 1x1-conv attention), without a
+``first_stage_model.`` prefix and without quant convs. diffusers' own single-file converter for LDM VAEs,
+``diffusers.loaders.single_file_utils.convert_ldm_vae_checkpoint``, maps exactly that layout (checked: every
+one of the 244 FLUX.1 names lands on the diffusers FLUX autoencoder with its shape), so the key names come
+from it and no key map is kept here. ``AutoencoderKL.from_single_file(..., config=<local folder>,
+local_files_only=True)`` loads the file offline too, but it reads the whole file into memory and reports a
+missing tensor only as "Cannot copy out of meta tensor" and an extra one not at all; hence the converter is
+run on names only (a placeholder per tensor: see :func:`diffusers_names`) and the tensors are then streamed,
+checked one-to-one (unexpected / mis-shaped / missing listed by name) and checked finite.
 
 Scale / shift are not stored in ``ae.safetensors``: FLUX uses scale 0.3611, shift 0.1159
 (latent = scale * (z - shift)), written to the diffusers config.
@@ -20,6 +17,7 @@ Scale / shift are not stored in ``ae.safetensors``: FLUX uses scale 0.3611, shif
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -31,11 +29,6 @@ FLUX_SCALING_FACTOR = 0.3611
 FLUX_SHIFT_FACTOR = 0.1159
 FLUX_NORM_GROUPS = 32  # the BFL code hard-codes GroupNorm(32, ...)
 
-_RESNET_PARTS = {"norm1": "norm1", "conv1": "conv1", "norm2": "norm2", "conv2": "conv2",
-                 "nin_shortcut": "conv_shortcut"}
-_ATTN_PARTS = {"norm": "group_norm", "q": "to_q", "k": "to_k", "v": "to_v", "proj_out": "to_out.0"}
-_OUTER = {"conv_in": "conv_in", "conv_out": "conv_out", "norm_out": "conv_norm_out"}
-
 
 def _levels(shapes: dict[str, tuple[int, ...]], side: str, group: str) -> int:
     found = {int(m.group(1)) for k in shapes if (m := re.match(rf"{side}\.{group}\.(\d+)\.", k))}
@@ -45,31 +38,34 @@ def _levels(shapes: dict[str, tuple[int, ...]], side: str, group: str) -> int:
     return len(found)
 
 
+def diffusers_names(shapes: dict[str, tuple[int, ...]], levels: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Run diffusers' LDM VAE converter on names only: diffusers name -> (BFL name, shape after the converter).
+
+    Each BFL tensor is replaced by a one-element placeholder expanded to its shape and holding its index, so
+    the converter's renames and 1x1-conv -> Linear slicing run without reading any data; a BFL name the
+    converter drops does not appear. ``levels``: number of encoder (= decoder) blocks.
+    """
+    from diffusers.loaders.single_file_utils import convert_ldm_vae_checkpoint
+
+    names = sorted(shapes)
+    placeholders = {n: torch.full((1,) * len(shapes[n]), i, dtype=torch.int64).expand(shapes[n]) if shapes[n]
+                    else torch.tensor(i) for i, n in enumerate(names)}
+    blocks = {"down_block_types": ["DownEncoderBlock2D"] * levels, "up_block_types": ["UpDecoderBlock2D"] * levels}
+    try:
+        converted = convert_ldm_vae_checkpoint(placeholders, blocks)
+    except KeyError as err:  # it indexes an up-sampler's bias directly once the weight is there
+        raise ValueError(f"ae.safetensors has no {err.args[0]!r} (BFL FLUX layout)") from None
+    # (A down-sampler's missing bias comes back as None: left out, so it is reported missing.)
+    return {k: (names[int(v.reshape(-1)[0])], tuple(v.shape)) for k, v in converted.items() if v is not None}
+
+
 def bfl_to_diffusers_key(name: str, levels: int) -> str | None:
-    """The diffusers ``AutoencoderKL`` name of one BFL key (``None``: not part of the BFL layout)."""
-    side, _, rest = name.partition(".")
-    if side not in ("encoder", "decoder"):
-        return None
-    m = re.fullmatch(r"(conv_in|conv_out|norm_out)\.(weight|bias)", rest)
-    if m:
-        return f"{side}.{_OUTER[m.group(1)]}.{m.group(2)}"
-    m = re.fullmatch(r"mid\.block_([12])\.(\w+)\.(weight|bias)", rest)
-    if m and m.group(2) in _RESNET_PARTS:
-        return f"{side}.mid_block.resnets.{int(m.group(1)) - 1}.{_RESNET_PARTS[m.group(2)]}.{m.group(3)}"
-    m = re.fullmatch(r"mid\.attn_1\.(\w+)\.(weight|bias)", rest)
-    if m and m.group(1) in _ATTN_PARTS:
-        return f"{side}.mid_block.attentions.0.{_ATTN_PARTS[m.group(1)]}.{m.group(2)}"
-    encoder = side == "encoder"
-    group, blocks, sampler = ("down", "down_blocks", "downsample") if encoder else ("up", "up_blocks", "upsample")
-    m = re.fullmatch(rf"{group}\.(\d+)\.block\.(\d+)\.(\w+)\.(weight|bias)", rest)
-    if m and m.group(3) in _RESNET_PARTS:
-        level = int(m.group(1)) if side == "encoder" else levels - 1 - int(m.group(1))
-        return f"{side}.{blocks}.{level}.resnets.{m.group(2)}.{_RESNET_PARTS[m.group(3)]}.{m.group(4)}"
-    m = re.fullmatch(rf"{group}\.(\d+)\.{sampler}\.conv\.(weight|bias)", rest)
-    if m:
-        level = int(m.group(1)) if side == "encoder" else levels - 1 - int(m.group(1))
-        return f"{side}.{blocks}.{level}.{sampler}rs.0.conv.{m.group(2)}"
-    return None
+    """The diffusers ``AutoencoderKL`` name diffusers' converter gives one BFL key (``None``: it drops it)."""
+    stem, _, kind = name.rpartition(".")
+    sibling = {"weight": f"{stem}.bias", "bias": f"{stem}.weight"}.get(kind)  # the converter moves samplers' pairs
+    shapes = {name: (1,), **({sibling: (1,)} if sibling else {})}
+    found = [k for k, (source, _) in diffusers_names(shapes, levels).items() if source == name]
+    return found[0] if found else None
 
 
 def bfl_vae_config(shapes: dict[str, tuple[int, ...]], scaling_factor: float = FLUX_SCALING_FACTOR,
@@ -101,10 +97,11 @@ def convert_flux_vae(src, out_dir, dtype: torch.dtype | None = None, allow_non_f
                      **config_kwargs) -> dict:
     """Convert a BFL ``ae.safetensors`` into a diffusers ``AutoencoderKL`` folder at ``out_dir``.
 
-    Every BFL tensor must map onto the diffusers model one-to-one with the expected shape (1x1 attention
-    convs become Linear weights); anything else raises ``ValueError`` listing the keys. ``dtype``: output
-    dtype (default: keep). NaN / infinite tensors are refused unless ``allow_non_finite``. Returns the
-    diffusers config. Tensors are streamed (the VAE is written as one file).
+    Every BFL tensor must map (diffusers' converter, :func:`diffusers_names`) onto the diffusers model
+    one-to-one with the expected shape (1x1 attention convs become Linear weights); anything else raises
+    ``ValueError`` listing the keys. ``dtype``: output dtype (default: keep). NaN / infinite tensors are refused
+    unless ``allow_non_finite``. Returns the diffusers config. Tensors are streamed (the VAE is written as one
+    file).
     """
     from diffusers import AutoencoderKL
 
@@ -115,19 +112,15 @@ def convert_flux_vae(src, out_dir, dtype: torch.dtype | None = None, allow_non_f
         with torch.device("meta"):
             model = AutoencoderKL(**config)
         wanted = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-        levels = len(config["block_out_channels"])
         mapping, unexpected, mismatched = {}, [], []
-        for name in sorted(shapes):
-            target = bfl_to_diffusers_key(name, levels)
-            if target is None or target not in wanted or target in mapping:
+        for target, (name, shape) in diffusers_names(shapes, len(config["block_out_channels"])).items():
+            if target not in wanted or name in mapping.values():
                 unexpected.append(name)
                 continue
-            shape = shapes[name]
-            if len(shape) == 4 and shape[2:] == (1, 1) and len(wanted[target]) == 2:
-                shape = shape[:2]  # 1x1 conv of the attention -> Linear
-            if shape != wanted[target]:
+            if shape != wanted[target] or math.prod(shape) != math.prod(shapes[name]):  # only 1x1 convs shrink
                 mismatched.append(f"{name} {list(shapes[name])} -> {target} expects {list(wanted[target])}")
             mapping[target] = name
+        unexpected += sorted(set(shapes) - set(mapping.values()) - set(unexpected))  # dropped by the converter
         missing = [k for k in wanted if k not in mapping]
         if unexpected or mismatched or missing:
             raise ValueError("ae.safetensors does not match the FLUX AutoencoderKL layout: "

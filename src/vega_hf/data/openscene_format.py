@@ -5,20 +5,20 @@ trees. A frame dict carries the key set of OpenScene's ``create_openscene_metada
 timestamp, log_name, log_token, scene_name, scene_token, map_location, roadblock_ids, vehicle_name, can_bus,
 lidar_path, lidar2ego_translation / _rotation, ego2global_translation / _rotation, ego_dynamic_state,
 traffic_lights, driving_command, cams, sample_prev, sample_next, ego2global, lidar2ego, lidar2global, anns),
-with numpy arrays where OpenScene has them. Every file is written to a temp name and renamed into place.
+with numpy arrays where OpenScene has them. Every file is written atomically
+(:func:`vega_hf.utils.io.atomic_write_bytes`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
-import os
 import pickle
 from pathlib import Path
 
 import numpy as np
 
-from ..utils.io import atomic_write_bytes as _atomic_write_bytes
+from ..utils.io import atomic_write_bytes  # re-exported: navsim_export and `vega-hf annotate` use it from here
 
 CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 
@@ -93,11 +93,6 @@ def link_frames(frames: list[dict]) -> list[dict]:
         f["sample_prev"] = frames[i - 1]["token"] if i > 0 else None
         f["sample_next"] = frames[i + 1]["token"] if i + 1 < len(frames) else None
     return frames
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``."""
-    _atomic_write_bytes(path, data)
 
 
 def write_log(root, data_split: str, log_name: str, frames: list[dict]) -> Path:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..utils.geometry2d import (convex_polygons_intersect_polygon, oriented_box_corners,
-                                points_in_polygons_banded as points_in_polygons, project_to_polyline,
+                                points_in_polygons, project_to_polyline,
                                 rectangles_overlap, segment_rectangle_overlap)
 from ..sim.geometry import EgoParameters
 from .scene import ScenePrimitives

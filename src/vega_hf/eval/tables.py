@@ -1,7 +1,7 @@
 """Writing evaluation results: per-example CSV, summary JSON and a Markdown table.
 
-Every file is written to a temporary file in the same directory and moved into place with ``os.replace``,
-so an interrupted run never leaves a half-written table. PDMS, EPDMS and their sub-metrics are stored as
+Every file is written through :func:`vega_hf.utils.io.atomic_write_text`, so an interrupted run never leaves a
+half-written table. PDMS, EPDMS and their sub-metrics are stored as
 fractions in CSV / JSON and shown x 100 in Markdown (as NAVSIM tables are).
 """
 
@@ -17,11 +17,6 @@ from ..utils.io import atomic_write_text
 
 PDM_SHOWN = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "c", "lk", "hc", "ec", "pdms", "epdms")
 OPEN_LOOP_SHOWN = ("l2_1s", "l2_2s", "l2_3s", "l2_4s", "ade", "fde")
-
-
-def write_text_atomic(path, text: str) -> Path:
-    """Write ``text`` atomically (temporary file in the same folder, then ``os.replace``)."""
-    return atomic_write_text(path, text)
 
 
 def rows_to_csv(rows: list[dict]) -> str:
@@ -108,7 +103,7 @@ def write_results(out_dir, rows: list[dict], summary: dict, meta: dict | None = 
     """Write ``per_example.csv``, ``summary.json`` and ``summary.md`` into ``out_dir``; returns their paths."""
     out_dir = Path(out_dir)
     return {
-        "csv": write_text_atomic(out_dir / "per_example.csv", rows_to_csv(rows)),
-        "json": write_text_atomic(out_dir / "summary.json", summary_to_json(summary, meta)),
-        "markdown": write_text_atomic(out_dir / "summary.md", summary_to_markdown(summary, meta)),
+        "csv": atomic_write_text(out_dir / "per_example.csv", rows_to_csv(rows)),
+        "json": atomic_write_text(out_dir / "summary.json", summary_to_json(summary, meta)),
+        "markdown": atomic_write_text(out_dir / "summary.md", summary_to_markdown(summary, meta)),
     }

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygon
+from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygons
 from vega_hf.utils.poses import wrap_angle
 
 # NAVSIM comfort limits (navsim.md section 5), applied here to finite differences of 2 Hz poses.
@@ -74,10 +74,7 @@ def ego_corners(geometry, states) -> np.ndarray:
 def drivable_ok(geometry, states) -> bool:
     """Every ego-box corner at every state lies in some roadblock / intersection / car-park polygon."""
     pts = ego_corners(geometry, states).reshape(-1, 2)
-    inside = np.zeros(len(pts), dtype=bool)
-    for area in geometry.areas:
-        inside |= points_in_polygon(pts, area.polygon)
-    return bool(inside.all())
+    return bool(points_in_polygons(pts, [area.polygon for area in geometry.areas]).any(-1).all())
 
 
 def collision_free(geometry, states) -> bool:
@@ -109,7 +106,7 @@ def red_light_ok(geometry, states, route: str = "default") -> bool:
     for tl in geometry.traffic_lights:
         if tl.lane_id not in on_route or tl.lane_id not in lanes:
             continue
-        inside = points_in_polygon(corners.reshape(-1, 2), lanes[tl.lane_id].polygon).reshape(n, 4).any(-1)
+        inside = points_in_polygons(corners, [lanes[tl.lane_id].polygon])[..., 0].any(-1)  # (n,) corners (n, 4, 2)
         if inside[0]:
             continue
         if (inside & np.asarray(tl.is_red[:n], dtype=bool)).any():

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygon
+from vega_hf.utils.geometry2d import convex_polygons_overlap, oriented_box_corners, points_in_polygons
 from vega_hf.utils.poses import wrap_angle
 from vega_hf.sim.checks import comfort_ok
 from vega_hf.sim.geometry import EgoParameters
@@ -187,13 +187,7 @@ def _on_road(ctx: PlanContext, poses) -> bool:
     lo, hi = corners.min(0), corners.max(0)
     b = ctx.poly_boxes
     near = np.nonzero((b[:, 0] <= hi[0]) & (b[:, 2] >= lo[0]) & (b[:, 1] <= hi[1]) & (b[:, 3] >= lo[1]))[0]
-    inside = np.zeros(len(corners), dtype=bool)
-    for i in near:
-        todo = ~inside
-        inside[todo] = points_in_polygon(corners[todo], ctx.polys[i])
-        if inside.all():
-            return True
-    return bool(inside.all())
+    return bool(points_in_polygons(corners, [ctx.polys[i] for i in near]).any(-1).all())
 
 
 def _lights_ok(ctx: PlanContext, route: Route, poses, s_travel) -> bool:

@@ -3,10 +3,7 @@ and a bird's-eye view with every intent's future drawn (colours match the captio
 
 from __future__ import annotations
 
-
 from PIL import Image, ImageDraw
-
-from vega_hf.utils.io import atomic_open
 
 from vega_hf.sim.bev import intent_color
 
@@ -39,8 +36,8 @@ def preview_image(scene, bev_size: int = 440, columns: int = 4) -> Image.Image:
 
 
 def save_preview(scene, path: str, **kwargs) -> str:
-    """Write the preview PNG atomically (temp file in the same directory, then ``os.replace``)."""
-    img = preview_image(scene, **kwargs)
-    with atomic_open(path, "wb") as f:
-        img.save(f, format="PNG", optimize=True)
+    """Write the preview PNG atomically (:func:`vega_hf.utils.visualisation.save_png`); returns ``path``."""
+    from vega_hf.utils.visualisation import save_png  # lazy: visualisation imports vega_hf.sim
+
+    save_png(preview_image(scene, **kwargs), path)
     return path

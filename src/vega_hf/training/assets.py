@@ -45,18 +45,13 @@ def train_sim_tokenizer(instructions, vocab_size: int = 1024):
 # ------------------------------------------------------------------------------------------------------ VAE
 
 def sim_vae(block_out_channels=(16, 32, 64, 64), latent_channels: int = 16, sample_size: int = 128):
-    """A small FLUX-layout ``AutoencoderKL`` (4 blocks -> 8x downsampling, no quant convs, no mid attention)."""
-    from diffusers import AutoencoderKL
+    """A small FLUX-layout ``AutoencoderKL`` (4 blocks -> 8x downsampling, no quant convs, no mid attention),
+    random weights from the global RNG; scale / shift start at 1 / 0 (:func:`train_vae` measures them)."""
+    from ..testing_utils import tiny_flux_vae
 
-    n = len(block_out_channels)
-    if n != 4:
-        raise ValueError(f"block_out_channels: expected 4 entries (8x downsampling), got {list(block_out_channels)}")
-    return AutoencoderKL(in_channels=3, out_channels=3, latent_channels=latent_channels,
-                         block_out_channels=tuple(block_out_channels), down_block_types=("DownEncoderBlock2D",) * n,
-                         up_block_types=("UpDecoderBlock2D",) * n, layers_per_block=1,
-                         norm_num_groups=min(16, min(block_out_channels)), use_quant_conv=False,
-                         use_post_quant_conv=False, mid_block_add_attention=False, sample_size=sample_size,
-                         scaling_factor=1.0, shift_factor=0.0)
+    return tiny_flux_vae(None, block_out_channels=block_out_channels, latent_channels=latent_channels,
+                         norm_num_groups=min(16, min(block_out_channels)), mid_block_add_attention=False,
+                         sample_size=sample_size, scaling_factor=1.0, shift_factor=0.0).train()
 
 
 def frame_pool(rows, max_size: int, stride: int = 16, max_frames: int = 4096, seed: int = 0) -> torch.Tensor:

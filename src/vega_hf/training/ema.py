@@ -1,8 +1,13 @@
 """Exponential moving average of the trainable weights (the exported model is the EMA).
 
-Hand-written rather than diffusers' ``EMAModel``: the shadows are float32 copies of only the part of each
-parameter this process holds (``ds_tensor`` under DeepSpeed ZeRO-3), so an update never gathers full
-parameters; ``EMAModel`` would gather every parameter at every step under ZeRO-3.
+Why hand-written and not diffusers' ``diffusers.training_utils.EMAModel``: under DeepSpeed ZeRO-3 (and FSDP)
+each process holds only a shard of every parameter, and the EMA should stay sharded too. Here the shadows are
+float32 copies of exactly this process's part (``ds_tensor`` under ZeRO-3, the local shard view under FSDP), so
+an update is local arithmetic and never gathers a full parameter. ``EMAModel.step`` instead wraps the
+parameters in ``deepspeed.zero.GatheredParameters`` under ZeRO-3, i.e. all-gathers every full parameter at every
+optimiser step (for the 7B model, the whole model's worth of communication per step), and clones its shadows in
+the parameters' own dtype (bf16 weights would give bf16 shadows, which drop updates of ``(1 - decay) * delta``
+smaller than bf16's resolution at decay 0.9999). Only the export gathers, once (:meth:`EMA.swapped_into`).
 """
 
 from __future__ import annotations

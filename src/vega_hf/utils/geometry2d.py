@@ -37,24 +37,49 @@ def oriented_box_corners(poses, length, width, rear=None):
     return np.stack([x, y], -1)
 
 
-def points_in_polygon(points, polygon):
-    """Even-odd test of points against one simple polygon.
+def points_in_polygons(points, polygons):
+    """Even-odd membership of many points in several simple polygons: the project's one point-in-polygon test.
+
+    A point is inside when a ray from it towards +x crosses an odd number of edges; an edge (y0 -> y1) counts
+    for a point at height py when ``min(y0, y1) <= py < max(y0, y1)`` and the point lies left of the edge's x
+    at py. Points exactly on an edge may go either way; NaN points are outside. Each edge is tested only
+    against the points whose y lies in its y-range (the only ones its ray can cross).
+
+    The points are sorted by y once; every (edge, point-in-band) pair of every polygon is evaluated in one
+    vectorised pass and the crossings are counted per (point, polygon). The cost follows the number of such
+    pairs instead of points x vertices, which matters for long, finely sampled lane and road polygons.
 
     Args:
         points: (..., 2).
-        polygon: (K, 2) vertices.
+        polygons: list of L (K_l, 2) vertex arrays (not closed); one polygon: ``[polygon]`` and ``[..., 0]``.
     Returns:
-        (...,) bool, True where the point is inside (points exactly on an edge may go either way).
+        (..., L) bool.
     """
     points = np.asarray(points, dtype=np.float64)
-    poly = np.asarray(polygon, dtype=np.float64)
-    px, py = points[..., 0:1], points[..., 1:2]  # (..., 1) against (K,) edges
-    x0, y0 = poly[:, 0], poly[:, 1]
-    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
-    crosses = (y0 > py) != (y1 > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_at = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
-    return np.count_nonzero(crosses & (px < x_at), axis=-1) % 2 == 1
+    pts = points.reshape(-1, 2)
+    n, n_poly = len(pts), len(polygons)
+    if n == 0 or n_poly == 0:
+        return np.zeros(points.shape[:-1] + (n_poly,), dtype=bool)
+    polys = [np.asarray(p, dtype=np.float64) for p in polygons]
+    x0 = np.concatenate([p[:, 0] for p in polys])
+    y0 = np.concatenate([p[:, 1] for p in polys])
+    x1 = np.concatenate([np.roll(p[:, 0], -1) for p in polys])
+    y1 = np.concatenate([np.roll(p[:, 1], -1) for p in polys])
+    poly_of = np.repeat(np.arange(n_poly), [len(p) for p in polys])
+    order = np.argsort(pts[:, 1], kind="stable")
+    ys = pts[order, 1]
+    # (y0 > py) != (y1 > py)  <=>  min(y0, y1) <= py < max(y0, y1)
+    lo = np.searchsorted(ys, np.minimum(y0, y1), side="left")
+    hi = np.searchsorted(ys, np.maximum(y0, y1), side="left")
+    cnt = hi - lo
+    edge = np.repeat(np.arange(len(x0)), cnt)
+    offset = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    pidx = order[lo[edge] + offset]
+    px, py = pts[pidx, 0], pts[pidx, 1]
+    x_at = x0[edge] + (py - y0[edge]) * (x1[edge] - x0[edge]) / (y1[edge] - y0[edge])
+    cross = px < x_at
+    counts = np.bincount(pidx[cross] * n_poly + poly_of[edge[cross]], minlength=n * n_poly)
+    return (counts.reshape(n, n_poly) % 2 == 1).reshape(points.shape[:-1] + (n_poly,))
 
 
 def convex_polygons_overlap(a, b):
@@ -115,36 +140,13 @@ def project_to_polyline(points, polyline):
     return s, d, np.arctan2(seg_i[..., 1], seg_i[..., 0])
 
 
-# --- Added for the PDM scorer (eval helper): bounding-box prefiltered tests over many points / boxes. ---
+# --- Added for the PDM scorer (eval helper): bounding-box prefiltered tests over many boxes. ---
 
 
 def polygon_bounds(polygon):
     """(K, 2) polygon -> (4,) axis-aligned bounds (xmin, ymin, xmax, ymax)."""
     poly = np.asarray(polygon, dtype=np.float64)
     return np.concatenate([poly.min(0), poly.max(0)])
-
-
-def points_in_polygons(points, polygons):
-    """Even-odd membership of many points in several polygons, testing only points inside each bounding box.
-
-    Same answers as :func:`points_in_polygon` applied to each polygon in turn, much faster when polygons are
-    small against the spread of the points (map polygons against every ego corner of every plan).
-
-    Args:
-        points: (..., 2).
-        polygons: list of L (K_l, 2) vertex arrays.
-    Returns:
-        (..., L) bool.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    flat = points.reshape(-1, 2)
-    out = np.zeros((flat.shape[0], len(polygons)), dtype=bool)
-    for j, poly in enumerate(polygons):
-        b = polygon_bounds(poly)
-        cand = np.flatnonzero((flat[:, 0] >= b[0]) & (flat[:, 0] <= b[2]) & (flat[:, 1] >= b[1]) & (flat[:, 1] <= b[3]))
-        if cand.size:
-            out[cand, j] = points_in_polygon(flat[cand], poly)
-    return out.reshape(points.shape[:-1] + (len(polygons),))
 
 
 def segments_intersect(a0, a1, b0, b1):
@@ -189,7 +191,7 @@ def convex_polygons_intersect_polygon(convex, polygon):
     if cand.size == 0:
         return out.reshape(lead)
     c = flat[cand]  # (N, K, 2)
-    hit = points_in_polygon(c, poly).any(-1)
+    hit = points_in_polygons(c, [poly])[..., 0].any(-1)
     # Polygon vertices inside a convex polygon: on the left of (or on) every counter-clockwise edge.
     edges = np.roll(c, -1, axis=1) - c  # (N, K, 2)
     rel = poly[None, None, :, :] - c[:, :, None, :]  # (N, K, M, 2)
@@ -250,44 +252,3 @@ def segment_rectangle_overlap(p0, p1, rect):
     normal = normal / np.maximum(np.linalg.norm(normal, axis=-1), 1e-12)[..., None]
     separated |= np.abs(dot(d, normal)) > hu * np.abs(dot(u, normal)) + hv * np.abs(dot(v, normal)) + 1e-9
     return ~separated
-
-
-def points_in_polygons_banded(points, polygons):
-    """Same answers as :func:`points_in_polygons`, testing each polygon edge only against the points whose
-    y lies in the edge's y-range (the only ones its horizontal ray can cross).
-
-    The points are sorted by y once; every (edge, point-in-band) pair of every polygon is evaluated in one
-    vectorised pass and the crossings are counted per (point, polygon). The cost follows the number of such
-    pairs instead of points x vertices, which matters for long, finely sampled lane and road polygons.
-
-    Args:
-        points: (..., 2).
-        polygons: list of L (K_l, 2) vertex arrays.
-    Returns:
-        (..., L) bool.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    pts = points.reshape(-1, 2)
-    n, n_poly = len(pts), len(polygons)
-    if n == 0 or n_poly == 0:
-        return np.zeros(points.shape[:-1] + (n_poly,), dtype=bool)
-    polys = [np.asarray(p, dtype=np.float64) for p in polygons]
-    x0 = np.concatenate([p[:, 0] for p in polys])
-    y0 = np.concatenate([p[:, 1] for p in polys])
-    x1 = np.concatenate([np.roll(p[:, 0], -1) for p in polys])
-    y1 = np.concatenate([np.roll(p[:, 1], -1) for p in polys])
-    poly_of = np.repeat(np.arange(n_poly), [len(p) for p in polys])
-    order = np.argsort(pts[:, 1], kind="stable")
-    ys = pts[order, 1]
-    # (y0 > py) != (y1 > py)  <=>  min(y0, y1) <= py < max(y0, y1)
-    lo = np.searchsorted(ys, np.minimum(y0, y1), side="left")
-    hi = np.searchsorted(ys, np.maximum(y0, y1), side="left")
-    cnt = hi - lo
-    edge = np.repeat(np.arange(len(x0)), cnt)
-    offset = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    pidx = order[lo[edge] + offset]
-    px, py = pts[pidx, 0], pts[pidx, 1]
-    x_at = x0[edge] + (py - y0[edge]) * (x1[edge] - x0[edge]) / (y1[edge] - y0[edge])
-    cross = px < x_at
-    counts = np.bincount(pidx[cross] * n_poly + poly_of[edge[cross]], minlength=n * n_poly)
-    return (counts.reshape(n, n_poly) % 2 == 1).reshape(points.shape[:-1] + (n_poly,))

@@ -291,7 +291,7 @@ def write_submission(predictions: dict, path, team_name: str, authors, email: st
 
     Args:
         predictions: token -> ``Trajectory`` or (8, 3) poses in the ego frame (navsim main: the first stage).
-        path: output file (written via a temporary file and ``os.replace``).
+        path: output file (written through :func:`vega_hf.utils.io.atomic_open`).
         team_name, authors (str or list), email, institution, country: the submission header.
         second_stage: navsim main only: token -> plan for the second-stage (synthetic) scenes; default none.
         submission_format: "v1" (navsim v1.1: ``predictions``) or "v2" (navsim main: ``first_stage_predictions``
