@@ -83,3 +83,24 @@ def test_config_validation():
         InstructSceneSimConfig(name="x", num_train_scenes=10, test_seed_start=5)
     with pytest.raises(ValueError, match="image_width"):
         InstructSceneSimConfig(name="x", sim={"image_width": 2})
+
+
+def test_build_writes_the_folder_with_a_dataset_card(tmp_path):
+    import datasets
+
+    from vega_hf.sim.dataset import build
+    from vega_hf.utils.hub import check_card
+
+    out = tmp_path / "sim"
+    ds = build("tiny", str(out), cache_dir=str(tmp_path / "cache"), num_train_scenes=2, num_test_scenes=1)
+    meta = check_card(out / "README.md", kind="dataset")
+    assert meta["license"] == "apache-2.0" and meta["size_categories"] == ["n<1K"]
+    assert meta["configs"] == [{"config_name": "tiny", "data_files": [{"split": "train", "path": "train/*.arrow"},
+                                                                      {"split": "test", "path": "test/*.arrow"}]}]
+    for split in ("train", "test"):  # the card's patterns name the files save_to_disk wrote
+        assert list(out.glob(f"{split}/*.arrow"))
+    assert f"train {len(ds['train']):,} rows" in (out / "README.md").read_text()
+    assert datasets.load_from_disk(str(out))["test"]["token"] == ds["test"]["token"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
+    with pytest.raises(ValueError, match="output_dir must not exist or be empty"):
+        build("tiny", str(out), cache_dir=str(tmp_path / "cache"), num_train_scenes=2, num_test_scenes=1)

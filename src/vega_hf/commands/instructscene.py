@@ -142,7 +142,7 @@ def build(args) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(manifest_path, {"settings": settings})
     split = HF_SPLIT.get(kwargs["split"], "train")
-    name = lambda i: f"data/{split}-{i:05d}-of-{len(shards):05d}.parquet"  # noqa: E731
+    name = lambda i: f"data/{split}-{i:05d}-of-{len(shards):05d}.parquet"
     done = _read_done(record_path, out)
     if sorted(done) != list(range(len(done))):  # shards are written in order: the done ones are a prefix
         raise ValueError(f"--out: shard files of {str(out)!r} are missing ({sorted(done)} recorded); use a new folder")
@@ -182,7 +182,43 @@ def build(args) -> dict:
             totals[key] = totals.get(key, 0) + value
     manifest = {"settings": settings, "split": split, "files": [name(i) for i in range(len(shards))], "totals": totals}
     write_json_atomic(manifest_path, manifest)
+    write_card(out, manifest)
     return manifest
+
+
+CARD_BODY = """# InstructScene (NAVSIM), split `{split}`
+
+NAVSIM scenes paired with driving instructions in the vega-hf example schema (`vega_hf.data.schema`),
+written by `vega-hf instructscene build`: {rows:,} examples in {files} Parquet shards (`data/`), built with
+the settings in `manifest.json` (per-shard rows, tokens and skip counts: `shards.jsonl`). The images and poses
+come from NAVSIM / OpenScene and are under the nuPlan licence; the full card (schema, scene selection,
+rebuilding) is `model_cards/instructscene.md` in the vega-hf repository. Load with
+`datasets.load_dataset("parquet", data_dir=this_folder + "/data")`.
+"""
+
+
+def dataset_card(splits: dict, rows: int | None = None, pattern: str = "data/{split}-*.parquet", body: str = ""):
+    """The ``huggingface_hub.DatasetCard`` of InstructScene: nuPlan licence (``other``), task, tags, size
+    category (``rows``; default the paper's navtrain size) and ``configs``: one per ``{config: split}`` of
+    ``splits``, its files at ``pattern`` (``{config}`` and ``{split}`` filled in)."""
+    from ..utils.hub import dataset_card as card
+    from ..utils.hub import size_category, split_files
+
+    if not isinstance(splits, dict) or not splits:
+        raise ValueError(f"splits: expected {{config name: split}}, got {splits!r}")
+    configs = [split_files((split,), pattern.replace("{config}", c), c) for c, split in splits.items()]
+    return card(body, pretty_name="InstructScene (NAVSIM)", license="other", license_name="nuplan",
+                size_categories=[size_category(85_109 if rows is None else rows)], configs=configs,
+                tags=["navsim", "nuplan", "autonomous-driving"], source_datasets=["extended"])
+
+
+def write_card(out: Path, manifest: dict) -> Path:
+    """``out/README.md``: the build's dataset card (front matter with its split files, and a short body)."""
+    from ..utils.io import atomic_write_text
+
+    rows, split = manifest["totals"]["rows"], manifest["split"]
+    body = CARD_BODY.format(split=split, rows=rows, files=len(manifest["files"]))
+    return atomic_write_text(out / "README.md", str(dataset_card({"default": split}, rows, body=body)))
 
 
 def main(args) -> int:

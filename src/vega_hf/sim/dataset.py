@@ -115,14 +115,51 @@ class InstructSceneSim(datasets.GeneratorBasedBuilder):
                 yield f"{seed}-{i}", row
 
 
+CARD_BODY = """# InstructScene-Sim ({config})
+
+Procedural driving scenes with instruction-conditioned expert futures, in the example schema of vega-hf
+(`vega_hf.data.schema.example_features()`), written by `vega_hf.sim.dataset.build` (config `{config}`:
+{description}; {rows}). Every scene is generated from its integer seed and is the same on every machine.
+The full dataset card (world, intents, expert, annotator, measured properties, limits) is
+`model_cards/instructscene-sim.md` in the vega-hf repository. Load this folder with
+`datasets.load_from_disk(folder)`.
+"""
+
+
+def dataset_card(config_names=("tiny", "small", "default"), num_rows: dict | None = None,
+                 pattern: str = "{config}/{split}/*.arrow", body: str = ""):
+    """The ``huggingface_hub.DatasetCard`` of InstructScene-Sim: licence, task, tags, size categories and one
+    ``configs`` entry per builder config (``pattern``: where a config's split files lie in the repo).
+
+    ``num_rows``: {config: rows} when known (a build), else the configs' nominal sizes (~3.7 rows a scene)."""
+    from ..utils.hub import dataset_card as card
+    from ..utils.hub import size_category, split_files
+
+    known = {c.name: c for c in InstructSceneSim.BUILDER_CONFIGS}
+    unknown = [c for c in config_names if c not in known and not (num_rows and c in num_rows)]
+    if unknown:
+        raise ValueError(f"config_names: unknown configs {unknown} (have {sorted(known)})")
+
+    def rows(name):
+        if num_rows and name in num_rows:
+            return int(num_rows[name])
+        return round(3.7 * (known[name].num_train_scenes + known[name].num_test_scenes))
+
+    sizes = sorted({size_category(rows(c)) for c in config_names})
+    configs = [split_files(("train", "test"), pattern.replace("{config}", c), c) for c in config_names]
+    return card(body, pretty_name="InstructScene-Sim", size_categories=sizes, configs=configs,
+                tags=["synthetic", "simulation", "world-model"], source_datasets=["original"])
+
+
 def build(config_name: str = "default", output_dir: str | None = None, cache_dir: str | None = None,
           num_proc: int | None = None, **overrides):
     """Build the dataset (``overrides`` go to :class:`InstructSceneSimConfig`) and return the DatasetDict;
-    with ``output_dir`` (which must not exist or be empty) it is also written there with ``save_to_disk``,
-    into a temporary sibling folder first and renamed at the end, so no half-written folder is left."""
+    with ``output_dir`` (which must not exist or be empty) it is also written there with ``save_to_disk``
+    plus a dataset card (``README.md``, see :func:`dataset_card`), into a temporary sibling folder first and
+    swapped in at the end (:func:`vega_hf.utils.io.atomic_dir`), so no half-written folder is left."""
     import os
-    import shutil
-    import tempfile
+
+    from ..utils.io import atomic_dir
 
     if output_dir is not None and os.path.isdir(output_dir) and os.listdir(output_dir):
         raise ValueError(f"output_dir must not exist or be empty, got {output_dir!r}")
@@ -130,15 +167,11 @@ def build(config_name: str = "default", output_dir: str | None = None, cache_dir
     builder.download_and_prepare(num_proc=num_proc)
     ds = builder.as_dataset()
     if output_dir is not None:
-        parent = os.path.dirname(os.path.abspath(output_dir))
-        os.makedirs(parent, exist_ok=True)
-        tmp = tempfile.mkdtemp(prefix=".instructscene-sim-", dir=parent)
-        try:
-            ds.save_to_disk(tmp)
-            if os.path.isdir(output_dir):
-                os.rmdir(output_dir)
-            os.replace(tmp, output_dir)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        n = sum(len(split) for split in ds.values())
+        body = CARD_BODY.format(config=config_name, description=builder.config.description or "custom",
+                                rows=", ".join(f"{name} {len(split):,} rows" for name, split in ds.items()))
+        card = dataset_card((config_name,), {config_name: n}, pattern="{split}/*.arrow", body=body)
+        with atomic_dir(output_dir) as tmp:
+            ds.save_to_disk(str(tmp))
+            card.save(os.path.join(tmp, "README.md"))
     return ds

@@ -1,8 +1,9 @@
 """End of a run: the EMA weights as a ``VegaPipeline`` folder (model, vae, scheduler, tokenizer), the LoRA
 adapter when there is one, ``run_info.json`` and a model card generated from the run.
 
-Every folder is written next to its destination under a temporary name and moved into place, so an
-interrupted export never leaves a half-written pipeline.
+Every folder is written next to its destination under a temporary name and moved into place
+(:func:`vega_hf.utils.io.atomic_dir`), so an interrupted export never leaves a half-written pipeline.
+:func:`push_run` uploads such a folder, card and run_info included, to the Hub.
 """
 
 from __future__ import annotations
@@ -10,14 +11,12 @@ from __future__ import annotations
 import copy
 import os
 import platform
-import shutil
-import tempfile
 from pathlib import Path
 
 import torch
 
 from ..pipelines.vega.input_checks import PAPER_SAMPLING
-from ..utils.io import write_json_atomic
+from ..utils.io import atomic_dir, atomic_write_text, write_json_atomic
 from .cards import render_model_card
 
 
@@ -30,17 +29,6 @@ def hardware_summary(accelerator) -> dict:
     return {"device": device, "num_processes": accelerator.num_processes,
             "distributed_type": accelerator.distributed_type.name, "mixed_precision": accelerator.mixed_precision,
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__}
-
-
-def replace_dir(tmp: Path, dest: Path) -> None:
-    """Move the finished folder ``tmp`` onto ``dest`` (an older ``dest`` is removed only after that)."""
-    old = None
-    if dest.exists():
-        old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
-        os.replace(dest, old)
-    os.replace(tmp, dest)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def ema_model_copy(trainer):
@@ -89,9 +77,7 @@ def export_run(trainer, result) -> str | None:
     if not acc.is_main_process:
         return None
     dest = Path(cfg.export.dir or Path(cfg.training.output_dir) / "pipeline")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-    try:
+    with atomic_dir(dest) as tmp:
         if cfg.lora.enabled:
             model.save_pretrained(str(tmp / "lora_adapter"))  # adapter_model.safetensors + adapter_config.json
             model = model.merge_and_unload()
@@ -102,16 +88,29 @@ def export_run(trainer, result) -> str | None:
         pipe.save_pretrained(str(tmp))
         info = run_info(trainer, result)
         write_json_atomic(tmp / "run_info.json", info)
-        (tmp / "README.md").write_text(render_model_card(info), encoding="utf-8")
-        replace_dir(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        card = render_model_card(info)
+        atomic_write_text(tmp / "README.md", card)
     if cfg.export.model_card:
-        card = Path(cfg.export.model_card)
-        card.parent.mkdir(parents=True, exist_ok=True)
-        card.write_text(render_model_card(info), encoding="utf-8")
+        atomic_write_text(cfg.export.model_card, card)
     return str(dest)
+
+
+def push_run(folder, repo_id: str, *, token: str | None = None, private: bool | None = None,
+             commit_message: str | None = None, create_pr: bool = False):
+    """Upload an exported run folder (pipeline, ``lora_adapter/``, ``run_info.json``, its card ``README.md``)
+    to the Hub repo ``repo_id``; returns the ``CommitInfo``.
+
+    The card is checked with the Hub library first (:func:`vega_hf.utils.hub.check_card`), so a folder with a
+    missing or broken card is refused before anything is uploaded."""
+    from ..utils.hub import check_card, upload_folder
+
+    folder = Path(folder)
+    for name in ("model_index.json", "run_info.json", "README.md"):
+        if not (folder / name).is_file():
+            raise ValueError(f"folder: {folder} is not an exported run (no {name})")
+    check_card(folder / "README.md")
+    return upload_folder(folder, repo_id, token=token, private=private, create_pr=create_pr,
+                         commit_message=commit_message or f"Upload vega-hf run {folder.name}")
 
 
 def run_info(trainer, result) -> dict:
