@@ -22,12 +22,16 @@ def pipe(tok):
     return tiny_pipeline(tok)
 
 
-def count_encodes(monkeypatch, pipe):
-    """Wrap ``pipe.vae.encode``: returns the list of (batch size, distinct frames) of every call."""
+def count_encodes(monkeypatch, pipe, rows=None):
+    """Wrap ``pipe.vae.encode``: returns the list of (batch size, distinct frames) of every call; with ``rows``
+    (a list) also appends the distinct input frames of every call to it."""
     calls, encode = [], pipe.vae.encode
 
     def wrapper(x, *args, **kwargs):
-        calls.append((x.shape[0], torch.unique(x.flatten(1), dim=0).shape[0]))
+        distinct = torch.unique(x.flatten(1), dim=0)
+        calls.append((x.shape[0], distinct.shape[0]))
+        if rows is not None:
+            rows.extend(distinct)
         return encode(x, *args, **kwargs)
 
     monkeypatch.setattr(pipe.vae, "encode", wrapper)
@@ -55,17 +59,41 @@ def test_batch_sizes_two_and_up_encode_a_frame_to_the_same_bits(pipe):
 
 
 def test_sliding_window_is_bit_identical_and_encodes_one_new_frame_per_call(pipe, monkeypatch):
-    seq = frames(3, 6)
-    off = [plan(pipe, window(seq, i), seed=i) for i in range(3)]
+    seq = frames(3, 7)
+    off = [plan(pipe, window(seq, i), seed=i) for i in range(4)]
     cache = pipe.enable_frame_cache(max_frames=16)
-    calls = count_encodes(monkeypatch, pipe)
-    on = [plan(pipe, window(seq, i), seed=i) for i in range(3)]
+    rows = []
+    calls = count_encodes(monkeypatch, pipe, rows)
+    on = []
+    for i in range(4):
+        before, seen = len(calls), len(rows)
+        on.append(plan(pipe, window(seq, i), seed=i))
+        if i == 0:
+            assert calls[before:] == [(4, 4)]  # the cold call: its 4 frames in one batch
+            continue
+        # Every later call encodes exactly one frame, the new one (seq[i + 3]); at this small size a lone frame
+        # is padded to a batch of 2 (the first time also probed alone, SingleFramePolicy).
+        new_px = preprocess_frames([seq[i + 3]], pipe.model.config)[0].flatten(1)
+        assert all(torch.equal(r, new_px[0]) for r in rows[seen:]) and len(rows) > seen
+        assert calls[before:] == ([(2, 1), (1, 1)] if i == 1 else [(2, 1)])
     for a, b in zip(off, on):
         assert np.array_equal(a.trajectories, b.trajectories) and np.array_equal(a.actions, b.actions)
         assert np.array_equal(a.selected_index, b.selected_index)
-    # Call 1 encodes its 4 frames in one batch; calls 2 and 3 one new frame each (padded to a batch of 2).
-    assert calls == [(4, 4), (2, 1), (2, 1)]
-    assert (cache.hits, cache.misses, len(cache)) == (6, 6, 6)
+    assert (cache.hits, cache.misses, len(cache)) == (9, 7, 7)
+
+
+def test_sliding_window_at_a_size_where_a_lone_frame_is_encoded_alone(tok, monkeypatch):
+    """VAE input 512x256: every convolution runs oneDNN at batch 1 too, so after the one probe a sliding-window
+    call runs the VAE once on one frame (no padding), and the features are still bit-identical to uncached ones
+    (hence the plans, which depend on the frames only through them)."""
+    big = tiny_pipeline(tok, vae_image_max_size=512, max_latent_size=32)
+    seq = frames(11, 6, size=(512, 256))
+    off = [big.encode_history([window(seq, i)]) for i in range(3)]
+    big.enable_frame_cache(max_frames=8)
+    calls = count_encodes(monkeypatch, big)
+    on = [big.encode_history([window(seq, i)]) for i in range(3)]
+    assert calls == [(4, 4), (2, 1), (1, 1), (1, 1)]  # cold; probe (padded + alone); alone
+    assert all(torch.equal(x, y) for a, b in zip(off, on) for x, y in zip(a, b))
 
 
 def test_encode_history_matches_uncached_with_batches_and_repeats(pipe):
@@ -100,7 +128,7 @@ def test_one_changed_pixel_is_a_miss(pipe, monkeypatch):
     changed[2][0, 10, 10] += 1e-3
     calls = count_encodes(monkeypatch, pipe)
     lat, pix = pipe.encode_history([changed])
-    assert calls == [(2, 1)] and cache.misses == 5
+    assert calls == [(2, 1), (1, 1)] and cache.misses == 5  # padded, and the one probe of the lone path
     pipe.disable_frame_cache()
     ref = pipe.encode_history([changed])
     assert torch.equal(lat, ref[0]) and torch.equal(pix, ref[1])

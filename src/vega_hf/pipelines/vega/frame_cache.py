@@ -9,11 +9,11 @@ gives (``key=``), together with everything else the features depend on (:func:`f
 identity, dtype and device and the image sizes of the model config), so a cache never serves another model's
 or another size's features. It assumes frozen weights: clear it after changing the VAE's weights in place.
 
-Exactness: PyTorch's CPU convolution picks its backend by batch size (batch 1 runs the native kernels, batch
->= 2 oneDNN), so a frame encoded alone differs from the same frame encoded within a batch in the last float
-bits (~1e-6). The uncached path encodes all B x K >= 2 frames of a call in one batch; the cache encodes its
-misses in one batch too and pads a lone miss to a batch of 2 (the frame twice), so every frame goes through
-the same kernels either way and cached plans are bit-identical to uncached ones (tests/test_frame_cache.py).
+Exactness: the uncached path encodes all B x K >= 2 frames of a call in one batch, and a frame's bits do not
+depend on the other frames of a batch (oneDNN; tests/test_frame_cache.py). The cache encodes its misses in one
+batch too; a lone miss is encoded alone in the batched layout when that was checked to give the batched bits for
+this VAE and size, else padded to a batch of 2 (the frame twice): :class:`~.encoders.SingleFramePolicy`. So
+cached plans are bit-identical to uncached ones, and a sliding-window call at the paper's sizes pays one frame.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
-from ...models.vega.image_processing import preprocess_frames, vae_encode
+from ...models.vega.image_processing import preprocess_frames
+from .encoders import SingleFramePolicy, encode_frames
 
 
 def frame_digest(frame) -> tuple:
@@ -47,10 +48,11 @@ def frame_digest(frame) -> tuple:
 
 def feature_context(config, vae) -> tuple:
     """What a frame's features depend on besides the frame: the VAE (identity, dtype, device, scale / shift)
-    and the sizes :func:`~vega_hf.models.vega.image_processing.preprocess_frames` resizes to."""
+    and the sizes / resampling of :func:`~vega_hf.models.vega.image_processing.preprocess_frames`."""
     vae_cfg = vae.config
     return (id(vae), str(vae.dtype), str(vae.device), vae_cfg.scaling_factor, getattr(vae_cfg, "shift_factor", None),
-            config.vae_image_max_size, config.vae_stride, config.vit_image_max_size, config.vision_config.patch_size)
+            config.vae_image_max_size, config.vae_stride,
+            config.vit_image_max_size, config.vision_config.patch_size, config.image_resample, config.vit_input)
 
 
 class FrameFeatureCache:
@@ -68,6 +70,7 @@ class FrameFeatureCache:
         self.max_frames, self.key = int(max_frames), key
         self._entries: OrderedDict = OrderedDict()
         self.hits = self.misses = 0
+        self.single = SingleFramePolicy()  # whether a lone miss may be encoded alone (exactly)
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -92,13 +95,15 @@ class FrameFeatureCache:
             self._entries.popitem(last=False)
 
 
-def encode_missing(vae, config, frames: list) -> tuple[torch.Tensor, torch.Tensor]:
-    """M >= 1 frames -> (latents (M, C, h, w), ViT pixels (M, 3, H, W)), float32 CPU, in ONE VAE call of at
-    least 2 frames (a lone frame goes twice) so the convolutions run the kernels of the batched path."""
+def encode_missing(vae, config, frames: list, context: tuple,
+                   single: SingleFramePolicy) -> tuple[torch.Tensor, torch.Tensor]:
+    """M >= 1 frames -> (latents (M, C, h, w), ViT pixels (M, 3, H, W)), float32 CPU, in ONE VAE call; a lone
+    frame goes through ``single`` (alone when that is exact for ``context``, else twice in a batch of 2; the
+    first lone frame of a context is encoded both ways, the one check)."""
     vae_px, vit_px = preprocess_frames(frames, config)
-    batch = vae_px if len(frames) > 1 else vae_px.repeat(2, 1, 1, 1)
     with torch.no_grad():  # a cached latent must not hold an autograd graph
-        lat = vae_encode(vae, batch.to(vae.device), sample=False)[: len(frames)]
+        px = vae_px.to(vae.device)
+        lat = single.encode_one(vae, px, context) if len(frames) == 1 else encode_frames(vae, px)
     return lat.float().cpu(), vit_px
 
 
@@ -119,7 +124,7 @@ def encode_history_cached(cache: FrameFeatureCache, config, vae, scenes: list) -
                 found[key] = item
     cache.hits, cache.misses = cache.hits + len(found), cache.misses + len(missing)
     if missing:
-        lat, vit = encode_missing(vae, config, list(missing.values()))
+        lat, vit = encode_missing(vae, config, list(missing.values()), context, cache.single)
         for i, key in enumerate(missing):
             found[key] = (lat[i].clone(), vit[i].clone())  # clones: an entry must not pin the whole batch
             cache.put(key, *found[key])
