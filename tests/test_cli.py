@@ -1,5 +1,6 @@
 """The `vega-hf` dispatcher: the global --threads option and its defaults, one-line errors of a command."""
 
+import os
 import sys
 import types
 
@@ -48,6 +49,8 @@ def probe(monkeypatch):
     module.main = main
     monkeypatch.setitem(sys.modules, "probe_command", module)
     monkeypatch.setitem(cli.COMMANDS, "probe", ("probe_command", "test"))
+    for name in cli._LIBRARY_BAR_ENVS:  # cli.main sets them; restored (unset) after the test
+        monkeypatch.setenv(name, "1")
     before = torch.get_num_threads()
     yield seen
     torch.set_num_threads(before)
@@ -72,3 +75,24 @@ def test_bad_threads_are_usage_errors(probe, monkeypatch, capsys):
 def test_a_commands_value_error_is_one_line_and_status_2(probe, capsys):
     assert cli.main(["--threads", "1", "probe", "--fail", "--x: bad\nvalue"]) == 2
     assert capsys.readouterr().err == "vega-hf probe: error: --x: bad value\n"
+
+
+def test_library_bars_follow_verbose_and_keep_the_users_choice(probe, monkeypatch):
+    hub, data = cli._LIBRARY_BAR_ENVS
+    monkeypatch.delenv(hub)
+    # Imported before cli.main sets the variable: huggingface_hub reads it once, and a "1" read then would stay
+    # for the rest of the session.
+    from diffusers.utils import logging as diffusers_logging
+
+    monkeypatch.setenv(data, "0")  # the user's own choice: bars on
+    try:
+        assert cli.main(["probe"]) == 0
+        assert os.environ.get(hub) == "1" and os.environ[data] == "0"
+        assert cli.main(["--verbose", "probe"]) == 0
+        assert hub not in os.environ and os.environ[data] == "0"
+        cli.pipeline_loading_bar(False)  # diffusers has no variable: switched in place
+        assert not diffusers_logging.is_progress_bar_enabled()
+        cli.pipeline_loading_bar(True)
+        assert diffusers_logging.is_progress_bar_enabled()
+    finally:
+        cli.library_progress_bars(True)

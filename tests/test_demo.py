@@ -46,7 +46,9 @@ def test_demo_prints_table_and_writes_png(tiny_pipeline, tmp_path, capsys):
                               image_steps=2, no_future_image=False, seed=0, out=str(out))
     torch.set_num_threads(1)
     assert demo.main(args) == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    assert "it/s]" not in captured.err and "s/it]" not in captured.err  # no per-step bars without --verbose
     assert "| scene | instruction | intent |" in text and text.count("| 100000") == 3 and "PDMS" in text
     assert "Drive smoothly and safely according to the observations." in text
     img = Image.open(out)

@@ -37,7 +37,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene-filter", default=None, help="NAVSIM scene-filter YAML or token file (one a line)")
     p.add_argument("--out", required=True, help="output JSONL")
     p.add_argument("--max-scenes", type=int, default=None, help="stop after this many scenes")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (by default one bar in scenes, shown only on a terminal)")
     add_ray_arguments(p)
 
 
@@ -55,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     vlm.add_argument("--model", default=DEFAULT_MODEL, help="image-text-to-text model id or local folder")
     vlm.add_argument("--prompts", default="vlm_v1", help="bundled prompt version or a prompt YAML")
-    vlm.add_argument("--batch-size", type=int, default=4)
+    vlm.add_argument("--batch-size", type=int, default=4, help="scenes per VLM generate call (default 4)")
     vlm.add_argument("--image-size", default="x".join(map(str, DEFAULT_IMAGE_SIZE)), help="WxH shown to the VLM")
     vlm.add_argument("--dtype", default="auto", help="auto, bfloat16, float16 or float32")
     vlm.add_argument("--device-map", default=None, help='e.g. "auto" to spread a large model over GPUs '
@@ -84,6 +85,11 @@ def rule_based_record(scene, seed: int = 0) -> AnnotationRecord:
         extra={"measurements": {k: round(v, 4) for k, v in labels.measurements().items()}, "seed": seed})
 
 
+def _bar_off(args) -> bool:
+    """No bar with --no-progress, nor when stderr is not a terminal (tqdm's redraws would fill a log file)."""
+    return args.no_progress or not sys.stderr.isatty()
+
+
 def run_rule_based(args) -> int:
     from tqdm.auto import tqdm
 
@@ -91,13 +97,13 @@ def run_rule_based(args) -> int:
     reader = _reader(args, BUILDER_CAMERA_FRAMES)
     if args.ray_address is None:
         lines = [rule_based_record(s, args.seed).to_json() + "\n"
-                 for s in tqdm(reader, desc="rule-based annotation", unit="scene", disable=args.no_progress)]
+                 for s in tqdm(reader, desc="rule-based annotation", unit="scene", disable=_bar_off(args))]
         summary = reader.stats.summary()
     else:
         from vega_hf.commands.annotate_ray import rule_based_lines_on_ray
 
         lines, stats = rule_based_lines_on_ray(reader, args.seed, args.ray_address, workers, args.logs_per_shard,
-                                               progress=not args.no_progress)
+                                               progress=not _bar_off(args))
         summary = stats.summary()
     atomic_write_bytes(args.out, "".join(lines).encode("utf-8"))  # whole file or nothing
     print(f"wrote {len(lines)} annotations to {args.out}; scan: {summary}")
@@ -128,13 +134,13 @@ def run_vlm(args) -> int:
         model, processor = load_vlm(args.model, dtype=dtype, device_map=args.device_map)
         annotator = VLMAnnotator(model, processor, model_id=args.model, prompts=args.prompts, image_size=size)
         counts = annotate_scenes(scenes, args.out, annotator, batch_size=args.batch_size,
-                                 progress=not args.no_progress)
+                                 progress=not _bar_off(args))
     else:
         from vega_hf.commands.annotate_ray import vlm_batches_on_ray
 
         run = vlm_batches_on_ray(args, dtype, size, workers, gpus_per_worker(args))
         counts = annotate_scenes(scenes, args.out, None, batch_size=args.batch_size,
-                                 progress=not args.no_progress, run_batches=run)
+                                 progress=not _bar_off(args), run_batches=run)
     print(f"{counts}; scan: {reader.stats.summary()}; output: {os.fspath(args.out)}")
     return 0
 

@@ -5,9 +5,13 @@ exposes ``add_arguments(parser)`` and ``main(args) -> int``; it is imported only
 ``vega-hf --help`` stays fast and one broken optional dependency cannot break the other commands.
 
 Global options come before the command: ``vega-hf --threads 1 demo`` (or ``VEGA_HF_NUM_THREADS=1 vega-hf demo``;
-the default is in :func:`choose_num_threads`). A ``ValueError`` raised by a command (a bad argument, an input
-the model cannot take) is reported as one line, ``vega-hf COMMAND: error: ...``, with exit status 2, like
-argparse's own usage errors; any other exception keeps its traceback.
+the default is in :func:`choose_num_threads`) and ``--verbose``. Without ``--verbose`` the libraries' own
+progress bars (diffusers' "Loading pipeline components", transformers' "Loading weights", datasets' "Generating
+... split", the pipeline's per-step denoising bar) are off, so a long job shows one bar of its own, counted in
+the user's units (examples, scenes, steps), and only on a terminal (see :func:`library_progress_bars`).
+A ``ValueError`` raised by a command (a bad argument, an input the model cannot take) is reported as one line,
+``vega-hf COMMAND: error: ...``, with exit status 2, like argparse's own usage errors; any other exception
+keeps its traceback.
 """
 
 from __future__ import annotations
@@ -32,9 +36,23 @@ COMMANDS = {
     "convert": ("vega_hf.commands.convert", "convert BAGEL-7B-MoT or Vega release checkpoints"),
 }
 
+# Commands that load a VegaPipeline: diffusers' loading bar is switched for them (each also sets its pipeline's
+# per-step bar from ``args.verbose``).
+PIPELINE_COMMANDS = ("demo", "plan", "evaluate", "serve")
 THREADS_ENV = "VEGA_HF_NUM_THREADS"
 # Global options that take a value: the word after them is not the command.
 _GLOBAL_VALUE_OPTIONS = ("--threads",)
+# Read by huggingface_hub (and transformers through it) and datasets when they are imported: set before any
+# command imports them, they switch those libraries' bars off in this process and in the processes it starts.
+_LIBRARY_BAR_ENVS = ("HF_HUB_DISABLE_PROGRESS_BARS", "HF_DATASETS_DISABLE_PROGRESS_BARS")
+# Libraries switched in place when already imported: (module, function suffix, the module holding the value of
+# the environment variable it read at import, that name). huggingface_hub and datasets let that value win over
+# their functions (and warn), so they are switched only when it was unset.
+_LIBRARY_BAR_SWITCHES = (
+    ("huggingface_hub.utils", "progress_bars", "huggingface_hub.constants", "HF_HUB_DISABLE_PROGRESS_BARS"),
+    ("datasets", "progress_bars", "datasets.config", "HF_DATASETS_DISABLE_PROGRESS_BARS"),
+    ("transformers.utils.logging", "progress_bar", None, None),
+    ("diffusers.utils.logging", "progress_bar", None, None))
 
 
 def _positive_int(text: str) -> int:
@@ -101,6 +119,35 @@ def _apply_num_threads(option: int | None) -> None:
         torch.set_num_threads(threads)
 
 
+def library_progress_bars(enabled: bool) -> None:
+    """Switch the libraries' own progress bars on (``--verbose``) or off (the default) for this process.
+
+    huggingface_hub, transformers and datasets read an environment variable when they are imported, and the CLI
+    sets it before any command imports them (a value the user set is kept, except that ``--verbose`` removes a
+    "1"). Libraries already imported (in-process callers, tests) are switched through their own functions;
+    diffusers has no variable, so :func:`pipeline_loading_bar` switches it for the commands that load a pipeline.
+    """
+    for name in _LIBRARY_BAR_ENVS:
+        if not enabled:
+            os.environ.setdefault(name, "1")
+        elif os.environ.get(name) == "1":
+            del os.environ[name]  # --verbose wins (also over our own default from an earlier call in-process)
+    for module, switch, env_module, env_name in _LIBRARY_BAR_SWITCHES:
+        if module not in sys.modules:
+            continue  # it reads the environment when imported
+        if env_module is not None and getattr(sys.modules[env_module], env_name, None) is not None:
+            continue  # the environment it was imported with has priority
+        getattr(sys.modules[module], f"{'enable' if enabled else 'disable'}_{switch}")()
+
+
+def pipeline_loading_bar(enabled: bool) -> None:
+    """diffusers' "Loading pipeline components" bar on or off. diffusers reads no environment variable for it and
+    importing it costs seconds, so :func:`main` calls this only for the commands that load a pipeline."""
+    from diffusers.utils import logging as diffusers_logging
+
+    diffusers_logging.enable_progress_bar() if enabled else diffusers_logging.disable_progress_bar()
+
+
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The top-level parser; only the ``selected`` command's module is imported to add its arguments."""
     parser = argparse.ArgumentParser(prog="vega-hf", description=__doc__.splitlines()[0])
@@ -108,6 +155,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                         help=f"torch CPU threads (default: ${THREADS_ENV}; else torch's own when $OMP_NUM_THREADS "
                              "is set; else the idle cores: the usable cores minus the 1-minute load average, at "
                              "least 1)")
+    parser.add_argument("--verbose", action="store_true",
+                        help="also show the libraries' own progress bars (pipeline loading, weights, dataset "
+                             "generation, per-step denoising); by default each long job shows one bar, on a "
+                             "terminal only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
@@ -140,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    library_progress_bars(args.verbose)
+    if args.command in PIPELINE_COMMANDS:
+        pipeline_loading_bar(args.verbose)
     try:
         _apply_num_threads(args.threads)
     except ValueError as err:

@@ -147,7 +147,8 @@ def main(args) -> int:
         raise ValueError(f"--pipeline: {str(path)!r} is not a VegaPipeline folder (no model_index.json); the "
                          "embedded model is built by recipes/train_sim.sh")
     pipe = VegaPipeline.from_pretrained(str(path))
-    pipe.set_progress_bar_config(disable=True)
+    # A few seconds of planning: no bar of its own; the per-step denoising bars only with --verbose.
+    pipe.set_progress_bar_config(disable=not getattr(args, "verbose", False))
     if pipe.model.config.world_model == "none":
         args.no_future_image = True
     scenes = pick_scenes(args.scenes, TEST_SEED_START if args.first_seed is None else args.first_seed)

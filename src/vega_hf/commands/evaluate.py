@@ -22,8 +22,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from pathlib import Path
+
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from ..eval.baselines import PipelinePlanner, constant_velocity_planner, expert_planner
 from ..eval.pdm import METRIC_COLUMNS, PDMConfig
@@ -37,25 +40,32 @@ BASELINES = ("expert", "constant_velocity", "default_instruction")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline", default=None, help="VegaPipeline folder (omit to run the baselines only)")
-    parser.add_argument("--dataset", default="sim", help="'sim' or a local dataset folder")
-    parser.add_argument("--split", default="test")
+    parser.add_argument("--dataset", default="sim",
+                        help="'sim' (InstructScene-Sim, built locally) or a local dataset folder (default sim)")
+    parser.add_argument("--split", default="test", help="dataset split to evaluate (default test)")
     parser.add_argument("--sim-config", default="small", help="InstructScene-Sim builder config for --dataset sim")
-    parser.add_argument("--max-examples", type=int, default=None)
+    parser.add_argument("--max-examples", type=int, default=None,
+                        help="evaluate only the first N examples of the split (default: all)")
     parser.add_argument("--num-trajectories", type=int, default=None,
                         help="plans sampled per example (N; default: the pipeline's own setting, else 1)")
     parser.add_argument("--select", choices=SELECTIONS, default="first",
                         help="'first': the pipeline's choice or plan 0; 'pdm': best of N by the PDM scorer")
-    parser.add_argument("--select-metric", choices=METRIC_COLUMNS, default="pdms")
+    parser.add_argument("--select-metric", choices=METRIC_COLUMNS, default="pdms",
+                        help="the PDM column --select pdm maximises (default pdms)")
     parser.add_argument("--baselines", default=",".join(BASELINES),
                         help=f"comma-separated subset of {BASELINES} ('' for none)")
     parser.add_argument("--missing-ec", choices=("exclude", "one"), default="exclude",
                         help="EPDMS without a previous frame: drop EC (/14) or count it as 1")
-    parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batch-size", type=int, default=8,
+                        help="examples per pipeline call (default 8; also the unit of resume and of Ray tasks)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="noise seed; each batch's noise depends only on it and the batch index (default 0)")
     parser.add_argument("--device", default=None, help="torch device for the pipeline (default: cuda if available)")
-    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"))
+    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"),
+                        help="torch dtype the pipeline runs in (default float32)")
     parser.add_argument("--output", default="outputs/evaluate", help="folder for per_example.csv / summary.*")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar (by default one bar in examples, shown only on a terminal)")
     add_ray_arguments(parser, gpus=True)
 
 PROGRESS_FILE = "progress.jsonl"
@@ -140,8 +150,10 @@ class _FolderSettings:
 
 
 def _eval_config(args) -> EvalConfig:
+    # The bar only on a terminal: in a log file tqdm's carriage-return redraws are noise.
+    progress = not args.no_progress and sys.stderr.isatty()
     return EvalConfig(select=args.select, select_metric=args.select_metric, batch_size=args.batch_size,
-                      pdm=PDMConfig(missing_ec=args.missing_ec), progress=not args.no_progress)
+                      pdm=PDMConfig(missing_ec=args.missing_ec), progress=progress)
 
 
 def fingerprint(args, num_examples: int) -> dict:
@@ -165,8 +177,8 @@ def main(args) -> int:
         pipe = _load_pipeline(args.pipeline, args.device, args.dtype) if args.pipeline else None
     if args.num_trajectories is None:  # the folder's planning setting (e.g. N plans and a consensus choice)
         args.num_trajectories = pipe.sampling_defaults["num_trajectories"] if pipe is not None else 1
-    if pipe is not None and args.no_progress:
-        pipe.set_progress_bar_config(disable=True)  # the per-call denoising bars too
+    if pipe is not None:  # a bar per batch inside the examples bar: only when asked for
+        pipe.set_progress_bar_config(disable=not getattr(args, "verbose", False) or args.no_progress)
     methods = build_methods(args, pipe)
     if not methods:
         raise ValueError("nothing to evaluate: give --pipeline or at least one of --baselines")
@@ -182,7 +194,9 @@ def main(args) -> int:
             args.device = "cpu"  # CPU actors on a cluster that also has GPUs: do not take one unreserved
         run_batches = batches_on_ray(args, examples, workers, gpus)
     start = time.perf_counter()
-    result = evaluate_resumable(examples, methods, config, progress, fingerprint(args, len(examples)), run_batches)
+    with logging_redirect_tqdm():  # log lines above the bar, not through it
+        result = evaluate_resumable(examples, methods, config, progress, fingerprint(args, len(examples)),
+                                    run_batches)
     meta = {"dataset": args.dataset, "split": args.split, "sim_config": args.sim_config if args.dataset == "sim"
             else None, "pipeline": args.pipeline, "examples": len(examples), "num_trajectories":
             args.num_trajectories, "select": args.select, "sampling": None if pipe is None else

@@ -18,12 +18,17 @@ class EvalWorker:
     """The methods of one evaluate run, built on a worker (``settings``: the command's arguments as a dict)."""
 
     def __init__(self, settings: dict):
+        from .cli import library_progress_bars, pipeline_loading_bar
         from .evaluate import _eval_config, _load_pipeline, build_methods
 
         args = argparse.Namespace(**settings)
+        verbose = bool(getattr(args, "verbose", False))
+        library_progress_bars(verbose)  # a worker on another node has not inherited the driver's environment
+        if args.pipeline:
+            pipeline_loading_bar(verbose)
         pipe = _load_pipeline(args.pipeline, args.device, args.dtype) if args.pipeline else None
         if pipe is not None:
-            pipe.set_progress_bar_config(disable=True)
+            pipe.set_progress_bar_config(disable=True)  # its bars would interleave in the driver's log
         self.methods = build_methods(args, pipe)
         self.config = _eval_config(args)
         self.config.progress = False

@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--seed", type=int, default=0, help="instruction draw seed (per token)")
     b.add_argument("--logs-per-shard", type=int, default=1, help="log files per shard (the unit of work and resume)")
     b.add_argument("--out", required=True, help="output folder")
-    b.add_argument("--no-progress", action="store_true")
+    b.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (by default one bar in shards, shown only on a terminal)")
     add_ray_arguments(b)
 
 
@@ -159,7 +160,8 @@ def build(args) -> dict:
                                                         actors=False))
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(shards), initial=len(done), desc="InstructScene shards", disable=args.no_progress)
+    bar = tqdm(total=len(shards), initial=len(done), desc="InstructScene shards", unit="shard",
+               disable=True if args.no_progress else None)
     with AnnotationWriter(record_path) as writer:
         for i, result in results:
             # Shards arrive in order, so `emitted` holds the tokens of every earlier shard, and only those.

@@ -257,6 +257,7 @@ def main(args) -> int:
     config = pipe.model.config
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     pipe = pipe.to(device)
+    pipe.set_progress_bar_config(disable=not getattr(args, "verbose", False))  # seconds of work: no per-step bar
     generator = torch.Generator("cpu").manual_seed(args.seed)
     out = pipe(frames, args.instruction, num_inference_steps=args.steps, num_trajectories=args.num_trajectories,
                past_actions=past, generate_future_image=bool(args.future_image), generator=generator,

@@ -205,7 +205,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-split", default="test", choices=("train", "test"),
                         help="with --sim-config: which seed range (the first --num-scenes of it)")
     parser.add_argument("--image-size", default=None, help="WxH of the rendered frames (default: SimConfig's)")
-    parser.add_argument("--jpeg-quality", type=int, default=95)
+    parser.add_argument("--jpeg-quality", type=int, default=95,
+                        help="JPEG quality of the camera blobs, 1-100 (default 95)")
 
 
 def _sim_setup(args):

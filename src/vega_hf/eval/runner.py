@@ -287,7 +287,7 @@ def evaluate(examples: Sequence | Iterable, methods: Sequence[Method], config: E
 
     cache = _SceneCache()
     total = total if total is not None else (len(examples) if hasattr(examples, "__len__") else None)
-    bar = tqdm(total=total, desc="evaluate", unit="ex", disable=not config.progress)
+    bar = tqdm(total=total, desc="evaluate", unit="example", disable=not config.progress)
     results = []
     for index, batch in enumerate(_batches(examples, config.batch_size)):
         results.append(evaluate_batch(batch, methods, config, index, cache))
@@ -373,7 +373,7 @@ def evaluate_resumable(examples, methods: Sequence[Method], config: EvalConfig, 
         run_batches = lambda work: (evaluate_batch(take(examples, a, b), methods, config, i, cache)  # noqa: E731
                                     for i, a, b in work)
     bar = tqdm(total=len(examples), initial=len(examples) - sum(b - a for _, a, b in todo), desc="evaluate",
-               unit="ex", disable=not config.progress)
+               unit="example", disable=not config.progress)
     import json
 
     with AnnotationWriter(progress_path) as writer:  # cuts a torn last line first

@@ -237,23 +237,45 @@ class TrainingRun:
     # ----------------------------------------------------------------------------------------------- run
     def run(self, should_stop=None) -> TrainResult:
         """Train until ``training.max_steps``. ``should_stop(state) -> bool`` is asked after every step (tests
-        use it to interrupt a run); an interrupted run neither checkpoints nor exports."""
+        use it to interrupt a run); an interrupted run neither checkpoints nor exports.
+
+        Progress, on the main process: one bar in optimiser steps on a terminal, with log lines (resume,
+        checkpoints) printed above it rather than through it; elsewhere (a log file, a pipe) no bar but one
+        INFO line per logged row (``training.log_every``)."""
         from tqdm.auto import tqdm
+        from tqdm.contrib.logging import logging_redirect_tqdm
 
         cfg = self.cfg.training
-        resume = resolve_resume(cfg.resume, self.out)
-        if resume is not None:
-            self.load_checkpoint(resume)
-        if self.acc.is_main_process:
-            self.out.mkdir(parents=True, exist_ok=True)
-            from ..utils.io import write_json_atomic
+        with logging_redirect_tqdm():
+            resume = resolve_resume(cfg.resume, self.out)
+            if resume is not None:
+                self.load_checkpoint(resume)
+            if self.acc.is_main_process:
+                self.out.mkdir(parents=True, exist_ok=True)
+                from ..utils.io import write_json_atomic
 
-            write_json_atomic(self.out / "config.json", self.cfg.to_dict())
-        start, global_batch = time.perf_counter(), cfg.batch_size * self.acc.num_processes
-        bar = tqdm(total=cfg.max_steps, initial=self.state.step, desc="train", unit="step",
-                   disable=not self.acc.is_main_process)
-        stopped = False
-        while self.state.step < cfg.max_steps and not stopped:
+                write_json_atomic(self.out / "config.json", self.cfg.to_dict())
+            # disable=None: tqdm draws only when stderr is a terminal (no carriage returns in a log file).
+            bar = tqdm(total=cfg.max_steps, initial=self.state.step, desc="train", unit="step",
+                       disable=None if self.acc.is_main_process else True)
+            start = time.perf_counter()
+            try:
+                stopped = self._steps(bar, should_stop, start)
+            finally:
+                bar.close()
+        result = TrainResult(self.state, stopped, self.history, seconds=time.perf_counter() - start)
+        if not stopped and self.cfg.export.enabled:
+            from .export import export_run
+
+            result.export_dir = export_run(self, result)
+        self.acc.wait_for_everyone()
+        return result
+
+    def _steps(self, bar, should_stop, start: float) -> bool:
+        """The epoch loop of :meth:`run`; returns whether ``should_stop`` interrupted it."""
+        cfg = self.cfg.training
+        global_batch = cfg.batch_size * self.acc.num_processes
+        while self.state.step < cfg.max_steps:
             skip = self.state.batch_in_epoch
             loader = self.acc.skip_first_batches(self.loader, skip) if skip else self.loader
             # accelerate's loaders call set_epoch(own iteration count) when iterated, and a skipping loader
@@ -271,25 +293,26 @@ class TrainingRun:
                            "epoch": s.epoch, "samples": s.samples_seen,
                            "seconds": round(time.perf_counter() - start, 2)}
                     self._log(row)
-                    bar.set_postfix(loss=f"{row['loss']:.4f}")
+                    self._report(bar, row)
                 bar.update()
                 if s.step % cfg.checkpoint_every == 0 or s.step == cfg.max_steps:
                     self.save_checkpoint()
                 if should_stop is not None and should_stop(s):
-                    stopped = True
-                    break
+                    return True
                 if s.step >= cfg.max_steps:
-                    break
-            else:
-                self.state.epoch, self.state.batch_in_epoch = self.state.epoch + 1, 0
-        bar.close()
-        result = TrainResult(self.state, stopped, self.history, seconds=time.perf_counter() - start)
-        if not stopped and self.cfg.export.enabled:
-            from .export import export_run
+                    return False
+            self.state.epoch, self.state.batch_in_epoch = self.state.epoch + 1, 0
+        return False
 
-            result.export_dir = export_run(self, result)
-        self.acc.wait_for_everyone()
-        return result
+    def _report(self, bar, row: dict) -> None:
+        """A logged row on the bar (a terminal) or as one INFO line (a log file: the bar is off there)."""
+        if not self.acc.is_main_process:
+            return
+        if not bar.disable:
+            bar.set_postfix(loss=f"{row['loss']:.4f}")
+        else:
+            logger.info("train: step %d/%d, loss %.4f, lr %.3g, %.1f s", row["step"], self.cfg.training.max_steps,
+                        row["loss"], row["lr"], row["seconds"])
 
 
 def train(cfg: TrainConfig, should_stop=None, accelerator=None) -> TrainResult:
