@@ -32,23 +32,29 @@ def test_embedded_folder_is_complete_and_loads_without_missing_keys():
 
 
 def test_embedded_model_follows_instructions_on_held_out_scenes():
+    """The claim is that the instruction changes the plan: the same scenes and intents planned with the
+    instruction and with the default instruction in its place (one batched call per scene)."""
+    from vega_hf.data.instructions import DEFAULT_INSTRUCTION
     from vega_hf.pipelines.vega.pipeline_vega import VegaPipeline
     from vega_hf.sim.dataset import TEST_SEED_START
 
     pipe = VegaPipeline.from_pretrained(str(ASSET))
     pipe.set_progress_bar_config(disable=True)
     args = argparse.Namespace(steps=20, image_steps=2, no_future_image=True, seed=0)
-    rows = []
+    asked, blind = [], []
     for scene in demo.pick_scenes(6, TEST_SEED_START + 40):  # not the scenes the README's demo shows
-        requests = demo.scene_requests(scene, 4)
-        plans, _ = demo.plan_scene(pipe, scene, requests, args)
-        rows += demo.score_requests(scene, requests, plans)
-    follows = np.mean([r["follows"] for r in rows])
-    pdms = np.mean([r["pdms"] for r in rows])
-    # Measured with the folder's planning defaults (9 plans, medoid, text guidance 2): 20 of 24 plans follow
-    # (0.83; these scenes' intents are mostly lane changes and stops, the hardest), mean PDMS 0.97. With the
-    # paper's settings (one plan, guidance 4) it was 23 of 24 and 0.92.
-    assert len(rows) == 24 and follows >= 0.8 and pdms >= 0.85, (follows, pdms, rows)
+        requests = [r for r in demo.scene_requests(scene, 4) if r["instruction_source"] != "default"]
+        controls = [dict(r, instruction=DEFAULT_INSTRUCTION) for r in requests]  # same intent, nothing asked
+        plans, _ = demo.plan_scene(pipe, scene, requests + controls, args)
+        rows = demo.score_requests(scene, requests + controls, plans)
+        asked, blind = asked + rows[: len(requests)], blind + rows[len(requests):]
+    follows, follows_blind = (np.mean([r["follows"] for r in rows]) for rows in (asked, blind))
+    pdms = np.mean([r["pdms"] for r in asked])
+    # Measured (folder defaults: 9 plans, medoid, text guidance 2; one thread): 14 of 18 instructed plans do
+    # what the intent asks (0.78; mostly lane changes and stops, the hardest), 5 of 18 with the default
+    # instruction (0.28), mean PDMS 0.97. The bounds leave 3 plans of slack on each figure.
+    assert len(asked) == 18 and follows >= 0.6 and follows - follows_blind >= 0.3 and pdms >= 0.85, (
+        follows, follows_blind, pdms, asked)
 
 
 # ------------------------------------------------------------------------------------------ bit-identical plans

@@ -1,6 +1,5 @@
 """VegaModel: block isolation, backends, KV cache, overfitting, save/load, 7B geometry, conventions."""
 
-import copy
 import math
 
 import pytest
@@ -311,16 +310,13 @@ def test_vit_crop_embedding_matches_siglip_conv_path():
     torch.testing.assert_close(ours, ref, atol=1e-5, rtol=1e-4)
 
 
-def test_act_expert_init_and_marker_routing():
+def test_act_expert_init():
     model = tiny_model()
     act = model.layers[0].experts["act"]
     assert torch.all(act.q_proj.bias == 0) and 0.01 < act.q_proj.weight.std() < 0.03
     assert torch.all(model.llm2vae.weight == 0)
-    cfg = copy.deepcopy(model.config)
-    assert cfg.planner_hidden_size == 16
-    # Issue 16: the action markers are und text tokens (full width), as in the release; the 0.1 routing put them
-    # on act (first 16 columns of their embedding row). Packing tests: tests/test_release_conventions.py.
-    assert cfg.action_marker_expert == "und"
+    # Where the action markers go (und, as in the release) is tested on packed sequences and plans in
+    # tests/test_release_conventions.py, and against the authors' code in tests/test_release_parity.py.
 
 
 @pytest.mark.slow

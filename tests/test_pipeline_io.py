@@ -67,7 +67,9 @@ def test_from_pretrained_dtype(pipe, tmp_path):
     out = _plan(half)
     assert torch.isfinite(out.trajectories).all() and torch.isfinite(out.future_images).all()
     ref = _plan(pipe)
-    assert (out.actions - ref.actions).abs().max() < 1.0  # same model, bf16 rounding only
+    # Same model, bf16 rounding only: measured 0.006 on normalised actions of std ~1 (3 steps, 2 plans); bf16 keeps
+    # 8 bits of mantissa (relative 4e-3), so 0.05 leaves room for rounding but not for a wrong computation.
+    assert (out.actions.float() - ref.actions).abs().max() < 0.05
 
 
 BAD_CALLS = [

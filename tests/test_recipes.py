@@ -109,9 +109,12 @@ def test_accelerate_configs_are_valid(path):
         assert cfg.num_processes == 8 and cfg.mixed_precision == "bf16"
         assert f["fsdp_reshard_after_forward"] == "HYBRID_SHARD" and f["fsdp_activation_checkpointing"] is True
         assert f["fsdp_transformer_layer_cls_to_wrap"].split(",")[0] == "VegaDecoderLayer"
-        from vega_hf.models.vega.attention import VegaDecoderLayer  # the wrapped class exists under that name
+        # accelerate resolves the wrap class by name among the model's modules: it must find the decoder layer.
+        from accelerate.utils.dataclasses import get_module_class_from_name
+        from helpers import tiny_model
 
-        assert VegaDecoderLayer.__name__ == "VegaDecoderLayer"
+        model = tiny_model()
+        assert get_module_class_from_name(model, "VegaDecoderLayer") is type(model.layers[0])
     if path.stem == "deepspeed_zero3":
         assert cfg.deepspeed_config["zero_stage"] == 3
 
