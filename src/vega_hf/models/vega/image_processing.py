@@ -86,13 +86,19 @@ def release_size(width: int, height: int, max_size: int, stride: int, min_size: 
     return w, h
 
 
+def _limits(config: VegaConfig, target: str) -> tuple[int, int]:
+    """(max size, stride) of the ``target`` "vae" or "vit" input."""
+    if target == "vae":
+        return config.vae_image_max_size, config.vae_stride
+    if target == "vit":
+        return config.vit_image_max_size, config.vision_config.patch_size
+    raise ValueError(f"target must be 'vae' or 'vit', got {target!r}")
+
+
 def target_size(config: VegaConfig, width: int, height: int, target: str) -> tuple[int, int]:
     """(width, height) a (width, height) image is resized to for ``target`` "vae" or "vit" under
     ``config.image_resample``."""
-    if target not in ("vae", "vit"):
-        raise ValueError(f"target must be 'vae' or 'vit', got {target!r}")
-    max_size, stride = ((config.vae_image_max_size, config.vae_stride) if target == "vae"
-                        else (config.vit_image_max_size, config.vision_config.patch_size))
+    max_size, stride = _limits(config, target)
     if config.image_resample == "pil_bicubic":
         return release_size(width, height, max_size, stride)
     return fit_size(width, height, max_size, stride)
@@ -138,9 +144,7 @@ def resize_frame(config: VegaConfig, image, target: str) -> torch.Tensor:
     if config.image_resample == "pil_bicubic":
         u8 = to_uint8_image(image)
         return uint8_to_model(pil_resize(u8, *target_size(config, u8.shape[1], u8.shape[0], target)))
-    max_size, stride = ((config.vae_image_max_size, config.vae_stride) if target == "vae"
-                        else (config.vit_image_max_size, config.vision_config.patch_size))
-    return resize_image(image, max_size, stride)
+    return resize_image(image, *_limits(config, target))
 
 
 def preprocess_frames(images, config: VegaConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -160,10 +164,10 @@ def preprocess_frames(images, config: VegaConfig) -> tuple[torch.Tensor, torch.T
             vit.append(uint8_to_model(pil_resize(src, *target_size(config, src.shape[1], src.shape[0], "vit"))))
         else:  # the vega-hf 0.1 path: decode each full-size frame once, resize it twice
             x = to_float_image(image)
-            v = resize_image(x, config.vae_image_max_size, config.vae_stride)
+            v = resize_image(x, *_limits(config, "vae"))
             vae.append(v)
             src = (v + 1.0) / 2.0 if from_vae else x
-            vit.append(resize_image(src, config.vit_image_max_size, config.vision_config.patch_size))
+            vit.append(resize_image(src, *_limits(config, "vit")))
     return torch.stack(vae), torch.stack(vit)
 
 
