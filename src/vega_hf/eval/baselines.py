@@ -78,15 +78,15 @@ class PipelinePlanner:
             pipe.enable_frame_cache(max_frames=16)
         self.seed = int(seed)
         self.pipe_kwargs = pipe_kwargs
-        self._calls = 0
+        self.calls = 0  # call k is seeded with seed + k; the evaluate runner sets it from the batch index
 
     def __call__(self, examples, instructions, num_trajectories: int = 1):
         import torch
 
         device = getattr(self.pipe, "device", None)
         gen_device = device if isinstance(device, torch.device) and device.type == "cuda" else "cpu"
-        generator = torch.Generator(gen_device).manual_seed(self.seed + self._calls)
-        self._calls += 1
+        generator = torch.Generator(gen_device).manual_seed(self.seed + self.calls)
+        self.calls += 1
         images = [list(ex["history_images"]) for ex in examples]
         out = self.pipe(images=images, instruction=list(instructions), num_trajectories=num_trajectories,
                         past_actions=pipeline_past_actions(self.pipe, examples), generator=generator,

@@ -209,7 +209,7 @@ def _plain(value):
 def seek_planners(methods: Sequence[Method], batch_index: int) -> None:
     """Put each planner's call counter where a single pass over the batches would have it at ``batch_index``.
 
-    :class:`~vega_hf.eval.baselines.PipelinePlanner` seeds call ``k`` with ``seed + k`` (``_calls``) and is
+    :class:`~vega_hf.eval.baselines.PipelinePlanner` seeds call ``k`` with ``seed + k`` (its ``calls`` counter) and is
     called once per method that uses it per batch; setting the counter from the batch index makes a batch's
     noise depend on its position in the split only, not on which worker runs it or on what ran before.
     """
@@ -217,8 +217,8 @@ def seek_planners(methods: Sequence[Method], batch_index: int) -> None:
     for m in methods:
         uses[id(m.plan_fn)] = uses.get(id(m.plan_fn), 0) + 1
     for m in methods:
-        if hasattr(m.plan_fn, "_calls"):
-            m.plan_fn._calls = batch_index * uses[id(m.plan_fn)]
+        if hasattr(m.plan_fn, "calls"):
+            m.plan_fn.calls = batch_index * uses[id(m.plan_fn)]
 
 
 def evaluate_batch(batch: list, methods: Sequence[Method], config: EvalConfig, index: int = 0,
