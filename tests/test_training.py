@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -13,7 +14,7 @@ from vega_hf.models.vega.configuration_vega import VegaConfig
 from vega_hf.training.checkpointing import list_checkpoints
 from vega_hf.training.ema import EMA
 from vega_hf.training.lora import apply_lora, count_parameters, lora_target_regex
-from vega_hf.training.config import LoraSection, apply_overrides, load_train_config
+from vega_hf.training.config import SECTIONS, LoraSection, TrainConfig, apply_overrides, load_train_config
 from vega_hf.training.data import EpochSampler, example_targets, frame_window
 from vega_hf.training.loop import TrainingRun
 from vega_hf.testing_utils import synthetic_rows, synthetic_trajectory, tiny_overrides
@@ -51,6 +52,71 @@ def test_config_base_overrides_and_errors(tmp_path):
     loop.write_text("base: a.yaml\n")
     with pytest.raises(ValueError, match="loops"):
         load_train_config(str(loop))
+
+
+# (override, the error it must raise): what draccus refuses (reworded to name the field), what it would
+# convert quietly (refused by check_kind before decoding) and what only validate() sees (NaN).
+CONFIG_ERRORS = [
+    ("training.max_steps=ten", r"^training\.max_steps must be an integer, got the string 'ten'$"),  # draccus
+    ("optim.betas=[0.9]", r"^optim\.betas must be a list of 2 numbers, got a list \[0\.9\]$"),  # draccus: length
+    ("optim.betas=[0.9, fast]", r"^optim\.betas\[1\] must be a number, got the string 'fast'$"),  # draccus: item
+    ("training.max_steps=true", r"^training\.max_steps must be an integer, got a boolean true$"),  # draccus: 1
+    ("optim.lr=[1, 2]", r"^optim\.lr must be a number, got a list \[1, 2\]$"),
+    ("training.output_dir=null", r"^training\.output_dir must be a string, got null$"),  # draccus: None
+    ("training.resume=7", r"^training\.resume must be a string, got an integer 7$"),  # draccus: '7'
+    ("export.name=yes", r"^export\.name must be a string, got a boolean true \(YAML reads yes"),  # draccus: 'True'
+    ("lora.modules_to_save=act2embed", r"^lora\.modules_to_save must be a list of strings, got the string"),
+    ("model.config=[[world_model, none]]", r"^model\.config must be a mapping, got a list"),  # draccus: a dict
+    ("optim.lr=.nan", r"^optim\.lr must be a number, got nan$"),  # validate(): NaN passes `lr <= 0`
+    ("export.scheduler_shift=.nan", r"^export\.scheduler_shift must be a number, got nan$"),
+    ("training.max_step=3", r"^unknown key\(s\) \['training\.max_step'\]; training takes \["),
+    ("export.sampling={steps: 3}", r"^export\.sampling: unknown keys \['steps'\]"),  # __post_init__ via draccus
+]
+
+
+@pytest.mark.parametrize("override, message", CONFIG_ERRORS, ids=[e[0] for e in CONFIG_ERRORS])
+def test_config_errors_name_the_field_and_what_it_takes(override, message):
+    with pytest.raises(ValueError, match=message):
+        load_train_config(None, [override])
+
+
+def test_config_decodes_yaml_values_through_draccus():
+    cfg = load_train_config(None, ["optim.lr=1e-3", "optim.betas=[0, 0.99]", "lora.modules_to_save=[act2embed]",
+                                   "training.mixed_precision=null", "model.pretrained=null", "data.max_examples=5",
+                                   "model.config={world_model: none, layers: {n: 2}}", "vae.random=null",
+                                   "data.sim_overrides={num_train_scenes: 3}"])
+    assert cfg.optim.lr == 0.001 and cfg.optim.betas == (0.0, 0.99) and type(cfg.optim.betas[0]) is float
+    assert cfg.lora.modules_to_save == ("act2embed",) and cfg.lora.experts == ("act", "gen")
+    assert cfg.training.mixed_precision is None and cfg.model.pretrained is None and cfg.data.max_examples == 5
+    assert cfg.model.config == {"world_model": "none", "layers": {"n": 2}} and cfg.vae.random is None
+    assert cfg.data.sim_overrides == {"num_train_scenes": 3}
+    assert TrainConfig.from_dict({"optim": {"lr": "1e-3"}}, source="x.yaml").source == "x.yaml"
+
+
+def _finetune_recipe():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("finetune_recipe",
+                                                  Path(__file__).parents[1] / "recipes" / "finetune.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    return recipe
+
+
+def test_finetune_help_lists_every_config_field_with_its_help_and_default():
+    recipe = _finetune_recipe()
+    text = " ".join(recipe.build_parser()[0].format_help().split())  # unwrapped
+    assert "--training.max_steps int optimiser steps to train for (default: 200000)" in text
+    assert "--optim.betas LIST AdamW betas" in text and "--config YAML" in text
+    for name, section in SECTIONS.items():
+        for f in dataclasses.fields(section):
+            assert f"--{name}.{f.name} " in text
+    args = recipe.parse_args(["--config", "a.yaml", "optim.lr=1e-4", "--training.max_steps", "5", "--lora",
+                              "--optim.betas", "[0.9, 0.99]", "ema.enabled=false"])
+    assert args.overrides == ["training.max_steps=5", "optim.betas=[0.9, 0.99]", "optim.lr=1e-4",
+                              "ema.enabled=false"]
+    assert args.config == "a.yaml" and args.lora and not hasattr(args, "training.max_steps")
 
 
 def test_unset_environment_variable_is_refused(monkeypatch, data_path, tmp_path):
