@@ -15,16 +15,22 @@ SEEDS = range(1_000_000, 1_000_024)  # held out: far from the seeds the sim test
 
 
 @pytest.fixture(scope="module")
-def scored():
+def scenes():
+    """The held-out scenes, generated once for the scoring fixture and the runner test."""
+    return [scene_mod.generate_scene(seed) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def scored(scenes):
     expert, cv, errors = [], [], []
-    for seed in SEEDS:
-        scene = scene_mod.generate_scene(seed)
+    for scene in scenes:
         g = scene.geometry
-        for intent in scene.intents:
-            plan = scene.futures[intent][:8]
+        plans = np.stack([scene.futures[intent][:8] for intent in scene.intents])
+        for intent, plan in zip(scene.intents, plans):
             expert.append(score_plans(plan, prepare_scene(g, intent)).row(0))
-            states = simulate_plans(plan, g.ego, g.ego_parameters)[0]
-            errors.append(np.linalg.norm(states[5::5, :2] - plan[:, :2], axis=-1).max())
+        # one batched tracker run per scene (the tracker treats each plan independently)
+        states = simulate_plans(plans, g.ego, g.ego_parameters)
+        errors.extend(np.linalg.norm(states[:, 5::5, :2] - plans[..., :2], axis=-1).max(-1))
         speed = float(np.hypot(*scene.ego_velocity))
         cv.append(score_plans(constant_velocity_plan(speed), g, "default").row(0))
     return expert, cv, np.asarray(errors)
@@ -46,12 +52,12 @@ def test_tracker_error_on_expert_plans(scored):
     assert np.median(errors) < 1.0 and errors.max() < 2.5
 
 
-def test_runner_on_sim_examples():
+def test_runner_on_sim_examples(scenes):
     pytest.importorskip("vega_hf.sim.examples")  # the sim's dataset rows (Scene.to_examples)
     from vega_hf.eval.baselines import constant_velocity_planner, expert_planner
     from vega_hf.eval.runner import EvalConfig, Method, evaluate
 
-    examples = [ex for seed in list(SEEDS)[:6] for ex in scene_mod.generate_scene(seed).to_examples(render=False)]
+    examples = [ex for scene in scenes[:6] for ex in scene.to_examples(render=False)]
     res = evaluate(examples, [Method("expert", expert_planner), Method("cv", constant_velocity_planner)],
                    EvalConfig(progress=False))
     expert, cv = res.summary["expert"], res.summary["cv"]

@@ -150,11 +150,13 @@ def test_sim_export_matches_the_sim_builder(tmp_path):
     from vega_hf.commands.cli import main
     from vega_hf.sim.dataset import InstructSceneSim
 
-    sim = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path / "sim"), num_train_scenes=0, num_test_scenes=2)
+    # one scene: its rows (one per feasible intent, each its own log) are what is compared field by field
+    sim = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path / "sim"), num_train_scenes=0, num_test_scenes=1)
     sim.download_and_prepare()
     sim_rows = {row["token"]: row for row in sim.as_dataset("test")}
+    assert len(sim_rows) >= 2  # several logs in the tree
     out = tmp_path / "tree"
-    assert main(["sim", "export-navsim", "--out", str(out), "--sim-config", "tiny", "--num-scenes", "2"]) == 0
+    assert main(["sim", "export-navsim", "--out", str(out), "--sim-config", "tiny", "--num-scenes", "1"]) == 0
     # The reader: the sim's own poses, tokens and frame paths (all 14 frames rendered).
     scenes = {s.token: s for s in NavsimReader(out, "test", out / "scene_filters" / "navtest.yaml",
                                                camera_frames=range(14))}

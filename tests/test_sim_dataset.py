@@ -10,7 +10,8 @@ from vega_hf.data.schema import INSTRUCTION_SOURCES, example_features
 from vega_hf.sim import SceneGeometry, SimConfig, generate_scene
 from vega_hf.sim.dataset import InstructSceneSim, InstructSceneSimConfig
 
-SIZES = {"num_train_scenes": 3, "num_test_scenes": 2}
+# two train scenes still give num_proc=2 two shards (one scene each) to compare with num_proc=1
+SIZES = {"num_train_scenes": 2, "num_test_scenes": 1}
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +32,8 @@ def test_features_splits_and_rows(built):
     ds = built[0].as_dataset()
     assert ds["train"].features == example_features() and ds["test"].features == example_features()
     train, test = ds["train"], ds["test"]
-    assert {r for r in train["scene_id"]} == {f"sim-{s}" for s in range(3)}
-    assert {r for r in test["scene_id"]} == {f"sim-{10_000_000 + s}" for s in range(2)}
+    assert {r for r in train["scene_id"]} == {f"sim-{s}" for s in range(2)}
+    assert {r for r in test["scene_id"]} == {f"sim-{10_000_000 + s}" for s in range(1)}
     assert not set(train["token"]) & set(test["token"])
     row = train[0]
     assert len(row["history_images"]) == 4 and len(row["future_images"]) == 8
@@ -92,7 +93,7 @@ def test_build_writes_the_folder_with_a_dataset_card(tmp_path):
     from vega_hf.utils.hub import check_card
 
     out = tmp_path / "sim"
-    ds = build("tiny", str(out), cache_dir=str(tmp_path / "cache"), num_train_scenes=2, num_test_scenes=1)
+    ds = build("tiny", str(out), cache_dir=str(tmp_path / "cache"), num_train_scenes=1, num_test_scenes=1)
     meta = check_card(out / "README.md", kind="dataset")
     assert meta["license"] == "apache-2.0" and meta["size_categories"] == ["n<1K"]
     assert meta["configs"] == [{"config_name": "tiny", "data_files": [{"split": "train", "path": "train/*.arrow"},
@@ -103,4 +104,4 @@ def test_build_writes_the_folder_with_a_dataset_card(tmp_path):
     assert datasets.load_from_disk(str(out))["test"]["token"] == ds["test"]["token"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
     with pytest.raises(ValueError, match="output_dir must not exist or be empty"):
-        build("tiny", str(out), cache_dir=str(tmp_path / "cache"), num_train_scenes=2, num_test_scenes=1)
+        build("tiny", str(out), cache_dir=str(tmp_path / "cache"), num_train_scenes=1, num_test_scenes=1)

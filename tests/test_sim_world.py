@@ -1,4 +1,7 @@
-"""The world and its export: determinism, SceneGeometry completeness and conventions, input validation."""
+"""The world and its export: determinism, SceneGeometry completeness and conventions, input validation.
+
+The variety of worlds (kinds, lane counts, curves, light changes, situations) is checked in test_sim_expert.py
+on the scenes it already generates."""
 
 import json
 import os
@@ -35,7 +38,10 @@ def test_same_seed_same_scene_different_seed_different_scene(scenes):
 
 
 def test_determinism_across_processes_and_hash_seeds(scenes):
-    code = ("import hashlib, json; from vega_hf.sim import generate_scene; "
+    # The sim is numpy-only (vega_hf.utils.poses falls back to numpy when torch cannot be imported), so the
+    # child blocks the torch import: ~1.3 s instead of ~3.1 s CPU for the same scene. A sim that came to need
+    # torch would fail here loudly (ImportError), not pass silently.
+    code = ("import sys; sys.modules['torch'] = None; import hashlib, json; from vega_hf.sim import generate_scene; "
             "print(hashlib.sha256(json.dumps(generate_scene(3).geometry.to_dict()).encode()).hexdigest())")
     env = dict(os.environ, PYTHONHASHSEED="12345")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
@@ -47,8 +53,8 @@ def test_determinism_across_processes_and_hash_seeds(scenes):
 def test_geometry_json_round_trip_and_conventions(scenes):
     for scene in scenes.values():
         g = scene.geometry
-        again = SceneGeometry.from_json(g.to_json())
-        assert again.to_json() == g.to_json()
+        text = g.to_json()
+        assert SceneGeometry.from_json(text).to_json() == text
         area_ids = {a.area_id for a in g.areas}
         for poly in [a.polygon for a in g.areas] + [ln.polygon for ln in g.lanes]:
             assert poly.ndim == 2 and poly.shape[1] == 2 and signed_area(poly) > 0  # counter-clockwise
@@ -95,24 +101,6 @@ def test_history_matches_ego_state(scenes):
         if v0 > 1.5 * max(a0, 0) + 0.5:  # constant acceleration over the whole history (no start from rest)
             # backward difference over [-0.5, 0] = speed at t = -0.25 s = v0 - 0.25 a0
             assert np.linalg.norm(h[3, :2] - h[2, :2]) / 0.5 == pytest.approx(v0 - 0.25 * a0, abs=0.05)
-
-
-def test_world_variety():
-    kinds, lanes, curved, red_changes, situations = set(), set(), False, False, set()
-    for seed in range(40):
-        scene = generate_scene(seed)
-        kinds.add(scene.kind)
-        situations.add(scene.situation)
-        world = scene._internal["world"]
-        lanes.add(len(world.ego_lanes))
-        if scene.kind == "road":
-            path = scene._internal["routes"]["default"].path
-            curved |= bool(np.abs(path.curvature).max() > 1e-3)
-        for tl in scene.geometry.traffic_lights:
-            red_changes |= bool(tl.is_red.any() and not tl.is_red.all())
-    assert kinds == {"road", "intersection", "t_junction"}
-    assert lanes == {1, 2, 3} and curved and red_changes
-    assert {"in_junction", "waiting_at_line", "braking_for_light", "pulling_away"} <= situations
 
 
 def test_intent_label_table_and_validation():

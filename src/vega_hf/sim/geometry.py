@@ -205,6 +205,10 @@ def _to_plain(x):
     if isinstance(x, (list, tuple)):
         return [_to_plain(v) for v in x]
     if isinstance(x, np.ndarray):
+        if x.dtype.kind in "biu" or (x.dtype.kind == "f" and np.isfinite(x).all()):
+            # tolist() already gives plain Python numbers here; the element-wise walk (most of to_dict's
+            # time) is only needed to turn NaN / inf into None.
+            return x.tolist()
         return _to_plain(x.tolist())
     if isinstance(x, (np.floating, float)):
         return None if not np.isfinite(x) else float(x)
