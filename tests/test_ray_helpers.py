@@ -45,7 +45,7 @@ class SlowFirstWorker:
     def run(self, shard: int):
         import time
 
-        time.sleep(0.15 * (self.total - shard))
+        time.sleep(0.05 * (self.total - shard))  # 50 ms steps: far above the scheduling jitter of a local task
         return shard * shard
 
 
@@ -55,3 +55,20 @@ class FakeCLIVLMWorker(FakeVLMWorker):
 
     def __init__(self, model_id, dtype, device_map, prompts, image_size):
         super().__init__(Path(prompts).parent / "killed")
+
+
+# What the pooled task workers of the module's commands import (torch, datasets, the eval runner, the readers).
+WARM_MODULES = ("vega_hf.commands.annotate", "vega_hf.commands.annotate_ray", "vega_hf.commands.evaluate",
+                "vega_hf.commands.evaluate_ray", "vega_hf.commands.instructscene", "vega_hf.data.instructscene")
+
+
+def warm_worker(seconds: float) -> int:
+    """Import :data:`WARM_MODULES` in this (pooled) Ray worker process, then hold it ``seconds`` so that a second
+    call lands on the other process; -> this process's pid."""
+    import importlib
+    import time
+
+    for name in WARM_MODULES:
+        importlib.import_module(name)
+    time.sleep(seconds)
+    return os.getpid()

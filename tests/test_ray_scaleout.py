@@ -17,13 +17,15 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from test_ray_helpers import FakeCLIVLMWorker, SlowFirstWorker, fake_records, kill_once  # noqa: E402
+from test_ray_helpers import FakeCLIVLMWorker, SlowFirstWorker, fake_records, kill_once, warm_worker  # noqa: E402
 from test_navsim_reader import SPLIT, build_log  # noqa: E402
 from test_vlm_annotate import save_tiny_qwen2_5_vl  # noqa: E402
 from vega_hf.commands.cli import main as cli  # noqa: E402
 from vega_hf.commands.evaluate_ray import EvalWorker  # noqa: E402
 
 TESTS = Path(__file__).resolve().parent
+# One cluster at a time: under pytest-xdist (--dist loadgroup) every test of this module runs on one worker.
+pytestmark = pytest.mark.xdist_group("ray")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -34,8 +36,15 @@ def ray_cluster(tmp_path_factory):
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join([src, str(TESTS)] + ([old] if old else []))
     ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
-             _temp_dir=str(tmp_path_factory.mktemp("ray")), configure_logging=False)
+             _temp_dir=str(tmp_path_factory.mktemp("ray")), configure_logging=False,
+             # Idle pooled workers are kept: otherwise Ray kills them while the actors below hold both CPUs,
+             # and every later task-mode command waits for new processes importing torch and datasets again.
+             _system_config={"kill_idle_workers_interval_ms": 0})
     print_before = builtins.print  # ray.init swaps in its own print (tqdm_ray); later modules expect the real one
+    # The 2 pooled task workers (processes reused by every task-mode command below) import torch, datasets and
+    # the commands' modules now, side by side on the 2 cores, instead of one after the other on first use.
+    warm = ray.remote(warm_worker).options(num_cpus=1)
+    assert len(set(ray.get([warm.remote(0.2) for _ in range(2)]))) == 2
     yield
     ray.shutdown()
     builtins.print = print_before
@@ -167,6 +176,39 @@ def test_vlm_command_on_ray_resumes_and_survives_a_killed_actor(navsim_root, tmp
     assert out.read_bytes() == reference  # nothing lost, nothing twice, the same order
 
 
+# -- InstructScene build (before evaluate's kill: the killed worker's replacement process starts cold) -------------
+
+
+def _build(root, out, *extra):
+    assert cli(["instructscene", "build", "--data-dir", str(root), "--config", "custom", "--split", SPLIT,
+                "--scene-filter", str(root / "tokens.txt"), "--instruction-source", "rule_based",
+                "--image-size", "32x18", "--out", str(out), "--no-progress", *extra]) == 0
+    return {p.name: p.read_bytes() for p in sorted((out / "data").iterdir())}
+
+
+def test_instructscene_build_on_2_workers_and_resumed_equals_one_process(navsim_root, tmp_path):
+    import datasets
+
+    from vega_hf.data.navsim import NavsimReader
+
+    tokens = [s.token for s in NavsimReader(navsim_root, SPLIT)]
+    (navsim_root / "tokens.txt").write_text("\n".join(tokens) + "\n")
+    single = _build(navsim_root, tmp_path / "single")
+    assert list(single) == [f"mini-{i:05d}-of-00003.parquet" for i in range(3)]
+    ds = datasets.load_dataset("parquet", data_files=sorted(str(p) for p in (tmp_path / "single" / "data").iterdir()),
+                               split="train")
+    assert ds["token"] == tokens[:len(ds)] and len(ds) > 0
+    assert _build(navsim_root, tmp_path / "ray1", "--ray-address", "auto", "--num-workers", "1") == single
+    out = tmp_path / "resumed"
+    _build(navsim_root, out)
+    lines = (out / "shards.jsonl").read_text().splitlines(keepends=True)
+    (out / "shards.jsonl").write_text("".join(lines[:1]))  # only the first shard was recorded
+    for name in sorted(single)[1:]:
+        (out / "data" / name).unlink()
+    assert _build(navsim_root, out, "--ray-address", "auto", "--num-workers", "2") == single
+    assert json.loads((out / "manifest.json").read_text())["totals"]["rows"] == len(ds)
+
+
 # -- evaluate ----------------------------------------------------------------------------------------------------
 
 
@@ -234,39 +276,6 @@ def test_evaluate_interrupted_run_resumes(eval_dataset, tmp_path):
         (out / "progress.jsonl").write_text(json.dumps({"fingerprint": {"seed": 5}}) + "\n")
         evaluate_resumable(examples, methods, ev._eval_config(args), out / "progress.jsonl",
                            ev.fingerprint(args, len(examples)))
-
-
-# -- InstructScene build -------------------------------------------------------------------------------------------
-
-
-def _build(root, out, *extra):
-    assert cli(["instructscene", "build", "--data-dir", str(root), "--config", "custom", "--split", SPLIT,
-                "--scene-filter", str(root / "tokens.txt"), "--instruction-source", "rule_based",
-                "--image-size", "32x18", "--out", str(out), "--no-progress", *extra]) == 0
-    return {p.name: p.read_bytes() for p in sorted((out / "data").iterdir())}
-
-
-def test_instructscene_build_on_2_workers_and_resumed_equals_one_process(navsim_root, tmp_path):
-    import datasets
-
-    from vega_hf.data.navsim import NavsimReader
-
-    tokens = [s.token for s in NavsimReader(navsim_root, SPLIT)]
-    (navsim_root / "tokens.txt").write_text("\n".join(tokens) + "\n")
-    single = _build(navsim_root, tmp_path / "single")
-    assert list(single) == [f"mini-{i:05d}-of-00003.parquet" for i in range(3)]
-    ds = datasets.load_dataset("parquet", data_files=sorted(str(p) for p in (tmp_path / "single" / "data").iterdir()),
-                               split="train")
-    assert ds["token"] == tokens[:len(ds)] and len(ds) > 0
-    assert _build(navsim_root, tmp_path / "ray1", "--ray-address", "auto", "--num-workers", "1") == single
-    out = tmp_path / "resumed"
-    _build(navsim_root, out)
-    lines = (out / "shards.jsonl").read_text().splitlines(keepends=True)
-    (out / "shards.jsonl").write_text("".join(lines[:1]))  # only the first shard was recorded
-    for name in sorted(single)[1:]:
-        (out / "data" / name).unlink()
-    assert _build(navsim_root, out, "--ray-address", "auto", "--num-workers", "2") == single
-    assert json.loads((out / "manifest.json").read_text())["totals"]["rows"] == len(ds)
 
 
 @pytest.mark.slow  # ~30 s: each actor imports diffusers and loads the embedded pipeline
