@@ -24,7 +24,10 @@ The plan the model learns is poses[4:12] (8 poses at 0.5 s); see :mod:`vega_hf.u
 
 from __future__ import annotations
 
-import datasets
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import datasets
 
 NUM_HISTORY = 4
 NUM_FUTURE_IMAGES = 8
@@ -42,6 +45,7 @@ LANE_CHANGE_LABELS = ("left", "right", "none")
 
 def example_features() -> datasets.Features:
     """The ``datasets.Features`` of one example (see the module docstring)."""
+    import datasets  # here, not at the top: the sim and the annotators import this module's labels only
     floats = lambda n: datasets.List(datasets.Value("float32"), length=n)  # noqa: E731
     return datasets.Features(
         {

@@ -14,21 +14,22 @@ Use float64 for global coordinates (NAVSIM's are ~1e5 m; float32 loses centimetr
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 
-try:  # torch is a hard dependency of the package, but keep this module importable on its own.
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None
+# torch is never imported here: a tensor argument means torch is already loaded, so the module is found in
+# sys.modules. The sim, the rule-based annotator and their worker processes use only numpy and so start
+# without paying torch's import (about 1.5 s of CPU each).
 
 
 def _is_torch(x) -> bool:
+    torch = sys.modules.get("torch")
     return torch is not None and isinstance(x, torch.Tensor)
 
 
 def _lib(x):
-    return torch if _is_torch(x) else np
+    return sys.modules["torch"] if _is_torch(x) else np
 
 
 def wrap_angle(angle):
@@ -37,7 +38,7 @@ def wrap_angle(angle):
 
 
 def _stack(xp, parts):
-    return xp.stack(parts, -1) if xp is torch else np.stack(parts, axis=-1)
+    return xp.stack(parts, -1) if xp is not np else np.stack(parts, axis=-1)
 
 
 def global_to_local(poses, origin):
@@ -79,7 +80,7 @@ def poses_to_deltas(poses, start=None):
     xp = _lib(poses)
     if start is None:
         start = xp.zeros_like(poses[..., 0, :])
-    prev = xp.cat([start[..., None, :], poses[..., :-1, :]], -2) if xp is torch else np.concatenate(
+    prev = xp.cat([start[..., None, :], poses[..., :-1, :]], -2) if xp is not np else np.concatenate(
         [start[..., None, :], poses[..., :-1, :]], axis=-2)
     dx = poses[..., 0] - prev[..., 0]
     dy = poses[..., 1] - prev[..., 1]
@@ -100,13 +101,13 @@ def deltas_to_poses(deltas, start=None):
     if start is None:
         start = xp.zeros_like(deltas[..., 0, :])
     # Heading of the pose *before* each step: start heading + cumulative dtheta of the earlier steps.
-    cum = xp.cumsum(deltas[..., 2], -1) if xp is torch else np.cumsum(deltas[..., 2], axis=-1)
+    cum = xp.cumsum(deltas[..., 2], -1) if xp is not np else np.cumsum(deltas[..., 2], axis=-1)
     theta_prev = start[..., 2:3] + cum - deltas[..., 2]
     c, s = xp.cos(theta_prev), xp.sin(theta_prev)
     gx = c * deltas[..., 0] - s * deltas[..., 1]
     gy = s * deltas[..., 0] + c * deltas[..., 1]
-    x = start[..., 0:1] + (xp.cumsum(gx, -1) if xp is torch else np.cumsum(gx, axis=-1))
-    y = start[..., 1:2] + (xp.cumsum(gy, -1) if xp is torch else np.cumsum(gy, axis=-1))
+    x = start[..., 0:1] + (xp.cumsum(gx, -1) if xp is not np else np.cumsum(gx, axis=-1))
+    y = start[..., 1:2] + (xp.cumsum(gy, -1) if xp is not np else np.cumsum(gy, axis=-1))
     return _stack(xp, [x, y, wrap_angle(start[..., 2:3] + cum)])
 
 
@@ -143,14 +144,14 @@ def past_actions_from_poses(past_poses) -> np.ndarray:
 def normalise_actions(deltas, mean, std):
     """(..., 3) raw deltas -> normalised ``(delta - mean) / std`` per channel."""
     xp = _lib(deltas)
-    mean = xp.as_tensor(mean, dtype=deltas.dtype, device=deltas.device) if xp is torch else np.asarray(mean)
-    std = xp.as_tensor(std, dtype=deltas.dtype, device=deltas.device) if xp is torch else np.asarray(std)
+    mean = xp.as_tensor(mean, dtype=deltas.dtype, device=deltas.device) if xp is not np else np.asarray(mean)
+    std = xp.as_tensor(std, dtype=deltas.dtype, device=deltas.device) if xp is not np else np.asarray(std)
     return (deltas - mean) / std
 
 
 def denormalise_actions(actions, mean, std):
     """(..., 3) normalised actions -> raw deltas ``action * std + mean``."""
     xp = _lib(actions)
-    mean = xp.as_tensor(mean, dtype=actions.dtype, device=actions.device) if xp is torch else np.asarray(mean)
-    std = xp.as_tensor(std, dtype=actions.dtype, device=actions.device) if xp is torch else np.asarray(std)
+    mean = xp.as_tensor(mean, dtype=actions.dtype, device=actions.device) if xp is not np else np.asarray(mean)
+    std = xp.as_tensor(std, dtype=actions.dtype, device=actions.device) if xp is not np else np.asarray(std)
     return actions * std + mean
