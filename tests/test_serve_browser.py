@@ -5,6 +5,7 @@ empty profile and the flags this machine needs (no background networking: the ne
 downloads a browser: Playwright only drives /usr/bin/chromium (``.ci/run`` installs Debian's package).
 """
 
+import importlib.util
 import os
 import re
 import shutil
@@ -13,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("gradio")
-playwright = pytest.importorskip("playwright.sync_api")
+# Found, not imported: every pytest-xdist worker collects this file, and importing gradio costs each one seconds.
+MISSING = [name for name in ("gradio", "playwright") if importlib.util.find_spec(name) is None]
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -25,8 +26,9 @@ DOCS_SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "serve.png"
 TIMEOUT_MS = 60_000
 
 # CI (.ci/run installs chromium) must run these tests, never skip them.
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).is_file() and not os.environ.get("CI"),
-                                reason="Debian chromium is not installed")
+pytestmark = [pytest.mark.skipif(not Path(CHROMIUM).is_file() and not os.environ.get("CI"),
+                                 reason="Debian chromium is not installed"),
+              pytest.mark.skipif(bool(MISSING), reason=f"not installed: {MISSING}")]
 
 
 def _free_port() -> int:
@@ -51,7 +53,9 @@ def server():
 
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
-    with playwright.sync_playwright() as p:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
         context = p.chromium.launch_persistent_context(
             str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM, headless=True, args=FLAGS,
             viewport={"width": 1280, "height": 1000})
