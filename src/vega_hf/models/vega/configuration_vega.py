@@ -99,8 +99,16 @@ class VegaConfig(PreTrainedConfig):
         ``world_model`` (future-image target: none / +4 s / +0.5 s / a random step named in the prompt),
         ``history_actions`` and ``interleave_length`` (image-action pairs per training sequence: that many
         history frames with a 1-step clean action block after each but the last, the last frame's action
-        being the plan);
+        being the plan), ``past_actions_droppable`` (see below);
       * training: condition-dropout probabilities, loss weights, ``loss_type``, ``image_timestep_shift``;
+      * ``past_actions_droppable`` (False; absent in older config.json files): the model was trained with the
+        interleaved past actions as a droppable CFG condition (the release's ``act_cond_dropout_prob``: with
+        probability ``action_dropout_prob`` every past-action block and the clean action copy are dropped,
+        their RoPE ids still advancing). The pipeline then plans without ``past_actions`` from that dropped
+        context, and with them may guide on them (``action_guidance_scale``). Needs
+        ``history_actions="interleave"``, ``action_prior="mean"`` (a constant-velocity plan cannot be decoded
+        without the last past delta) and ``action_dropout_prob > 0``. False: a call without past actions is
+        refused (models trained before the field, e.g. the embedded vega-sim);
       * conventions (defaults = the authors' release at inference, what ``vega-hf convert`` writes; the
         vega-hf 0.1 values in :data:`LEGACY_CONVENTIONS` only for models trained that way, e.g. the embedded
         vega-sim):
@@ -189,6 +197,7 @@ class VegaConfig(PreTrainedConfig):
     world_model: str = "plan_end"
     history_actions: str = "none"
     interleave_length: int = 4
+    past_actions_droppable: bool = False
 
     # Training (architecture.md §7).
     text_dropout_prob: float = 0.3
@@ -277,6 +286,7 @@ class VegaConfig(PreTrainedConfig):
                 check_finite(f"{name}[{i}]", value, positive=name == "action_std")
         for name in ("text_dropout_prob", "vision_dropout_prob", "action_dropout_prob"):
             check_prob(name, getattr(self, name))
+        self._check_past_actions_droppable()
         check_finite("image_timestep_shift", self.image_timestep_shift, positive=True)
         # The action tokens live at the planner width; with action_marker_expert="act" (vega-hf 0.1 only) the
         # markers do too and read the first `planner width` columns of their text-embedding row. (In the release
@@ -294,6 +304,21 @@ class VegaConfig(PreTrainedConfig):
             raise ValueError(f"vae_image_max_size / {stride} exceeds max_latent_size ({self.max_latent_size})")
         if self.vit_image_max_size // vc.patch_size > self.vit_max_patches_per_side:
             raise ValueError("vit_image_max_size / patch_size exceeds vision_config.image_size / patch_size")
+
+    def _check_past_actions_droppable(self) -> None:
+        check_bool("past_actions_droppable", self.past_actions_droppable)
+        if not self.past_actions_droppable:
+            return
+        need = {"history_actions": ("interleave", "there are no past actions to drop otherwise"),
+                "action_prior": ("mean", "a constant-velocity plan is an offset from the last past delta, which a "
+                                 "call without past actions does not have")}
+        for name, (value, why) in need.items():
+            if getattr(self, name) != value:
+                raise ValueError(f"VegaConfig.past_actions_droppable=True needs {name}={value!r} ({why}); got "
+                                 f"{getattr(self, name)!r}")
+        if not self.action_dropout_prob > 0:
+            raise ValueError("VegaConfig.past_actions_droppable=True needs action_dropout_prob > 0 (the model must "
+                             f"see the dropped context in training), got {self.action_dropout_prob!r}")
 
     @classmethod
     def from_dict(cls, config_dict: dict, **kwargs):

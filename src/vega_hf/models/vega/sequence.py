@@ -44,7 +44,10 @@ world model on. 23 tokens (``*`` = noisy: loss block, invisible to other blocks)
 
 Condition dropout (training, per sample): text (p 0.3) removes the text block; vision (p 0.3) removes all
 history VAE + ViT blocks but keeps their RoPE ids; clean action (p 0.1) removes the clean action copy and,
-with interleaved history, the past-action blocks (one modality is dropped or kept jointly, paper §3.3).
+with interleaved history, the past-action blocks (one modality is dropped or kept jointly, paper §3.3; the
+release's ``act_cond_dropout_prob``). The same dropped blocks (no tokens, RoPE ids kept) make the inference
+context without past actions (``config.past_actions_droppable``: a call without them, and the no-past-action
+context of action guidance).
 
 KV-cache layout
 ---------------
@@ -82,14 +85,17 @@ def history_blocks(config: VegaConfig, history_latents, history_pixels, past_act
 
     Args:
         history_latents: (K, C, h, w) VAE latents; history_pixels: (K, 3, H, W) ViT pixels in [-1, 1];
-        past_actions: (K-1, A) normalised deltas, required exactly when actions are interleaved.
+        past_actions: (K-1, A) normalised deltas, required when actions are interleaved, except that
+            ``drop_past_actions`` may go without them: the dropped blocks carry no tokens, only their RoPE ids,
+            so the context without past actions at inference is token for token the training sample whose past
+            actions were dropped.
     """
     k = len(history_latents)
     if k < 1 or len(history_pixels) != k:
         raise ValueError(f"history_latents and history_pixels must hold the same number (>= 1) of frames, got "
                          f"{k} and {len(history_pixels)}")
     interleave = config.history_actions == "interleave"
-    if interleave:
+    if interleave and not (drop_past_actions and past_actions is None):
         if past_actions is None or tuple(past_actions.shape) != (k - 1, config.action_dim):
             got = None if past_actions is None else tuple(past_actions.shape)
             raise ValueError(f"past_actions must be ({k - 1}, {config.action_dim}) with "
@@ -101,7 +107,8 @@ def history_blocks(config: VegaConfig, history_latents, history_pixels, past_act
         blocks.append(Block("vae", history_latents[i], dropped=drop_vision, name=f"history_vae_{i}"))
         blocks.append(Block("vit", history_pixels[i], dropped=drop_vision, name=f"history_vit_{i}"))
         if interleave and i < k - 1:
-            blocks.append(Block("action", past_actions[i:i + 1], dropped=drop_past_actions, name=f"past_action_{i}"))
+            step = None if past_actions is None else past_actions[i:i + 1]
+            blocks.append(Block("action", step, dropped=drop_past_actions, name=f"past_action_{i}"))
     return blocks
 
 
@@ -137,10 +144,12 @@ def _check_shape(name: str, x, shape: tuple) -> None:
 
 def build_context(config: VegaConfig, tokenizer, *, history_latents, history_pixels, instruction: str | None,
                   past_actions=None, drop_text: bool = False, drop_vision: bool = False,
-                  future_index: int | None = None) -> list[Block]:
+                  drop_past_actions: bool = False, future_index: int | None = None) -> list[Block]:
     """Blocks of one inference context (history + instruction, no noisy block): the CFG contexts are
-    cond (default), no-text (``drop_text``) and no-image (``drop_vision``). Its next RoPE id is r."""
-    blocks = history_blocks(config, history_latents, history_pixels, past_actions, drop_vision=drop_vision)
+    cond (default), no-text (``drop_text``), no-image (``drop_vision``) and no-past-action
+    (``drop_past_actions``; also the cond context of a call without past actions). Its next RoPE id is r."""
+    blocks = history_blocks(config, history_latents, history_pixels, past_actions, drop_vision=drop_vision,
+                            drop_past_actions=drop_past_actions)
     blocks.append(prompt_block(config, tokenizer, instruction, future_index, dropped=drop_text)[0])
     return blocks
 
@@ -179,6 +188,9 @@ def build_training_sample(config: VegaConfig, tokenizer, *, history_latents, his
         if future_index is None or not 0 <= future_index < config.action_horizon:
             raise ValueError(f"future_index must be in [0, {config.action_horizon}) for world_model='random_frame', "
                              f"got {future_index}")
+    if config.history_actions == "interleave" and past_actions is None:  # dropped or not: drawn here, not given
+        raise ValueError(f"past_actions must be ({len(history_latents) - 1}, {config.action_dim}) in a training "
+                         "sample with history_actions='interleave', got None (condition dropout drops them)")
     blocks = history_blocks(config, history_latents, history_pixels, past_actions,
                             drop_vision=drop_vision, drop_past_actions=drop_action)
     blocks.append(prompt_block(config, tokenizer, instruction, future_index, dropped=drop_text, training=True)[0])

@@ -2,10 +2,13 @@
 
 Velocities v = eps - x0 (t = 1 is noise; the grid is in :mod:`.scheduling`).
 
-Guidance is nested, not additive. Actions (per-token renorm after the text stage):
+Guidance is nested, not additive. Actions (per-token renorm after the text stage; the past-action stage
+only for a ``config.past_actions_droppable`` model called with past actions, in the release's order text,
+action, image: its ``_forward_flow_action`` with ``cfg_act_scale``):
     v_txt = v_notext + s_text (v_cond - v_notext)
     v_txt <- v_txt * clamp(|v_cond| / |v_txt|, renorm_min, 1)      norms over the A channels of each step
-    v     = v_noimg + s_img (v_txt - v_noimg)
+    v_act = v_nopast + s_act (v_txt - v_nopast)                   no-past-action context: past actions dropped
+    v     = v_noimg + s_img (v_act - v_noimg)
 Future image (contexts cond / no-text / no-image, each continuing the clean planned action, and no-action,
 the prefix before the action), nested as the release's ``cfg_renorm_type="text_channel"``: the text stage is
 renormed per token against v_cond as for actions, then the action stage, then the image stage:
@@ -46,11 +49,15 @@ def _renorm(v: torch.Tensor, v_ref: torch.Tensor, dims, renorm_min: float) -> to
 
 
 def guide_actions(v_cond, v_notext=None, v_noimg=None, text_scale: float = 4.0, image_scale: float = 2.0,
-                  renorm_min: float = 0.0) -> torch.Tensor:
-    """Nested text / image CFG for action velocities (..., T, A); a ``None`` branch skips its stage."""
+                  renorm_min: float = 0.0, v_nopast=None, action_scale: float = 2.0) -> torch.Tensor:
+    """Nested text / past-action / image CFG for action velocities (..., T, A); a ``None`` branch skips its
+    stage. (The release skips every stage when text guidance is off, and its past-action stage when image
+    guidance is off; here each stage depends only on its own branch.)"""
     v = v_cond
     if v_notext is not None:
         v = _renorm(v_notext + text_scale * (v_cond - v_notext), v_cond, -1, renorm_min)
+    if v_nopast is not None:
+        v = v_nopast + action_scale * (v - v_nopast)
     if v_noimg is not None:
         v = v_noimg + image_scale * (v - v_noimg)
     return v

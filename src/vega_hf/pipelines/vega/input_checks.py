@@ -180,8 +180,11 @@ def check_past_actions(past_actions, config: VegaConfig, batch_size: int) -> tor
                              "(config.history_actions='none'); pass None")
         return None
     if past_actions is None:
+        if config.past_actions_droppable:  # planned from the context with the past actions dropped
+            return None
         raise ValueError(f"past_actions: required with config.history_actions='interleave': {shape} raw deltas "
-                         "per scene")
+                         "per scene (this model was not trained with droppable past actions: "
+                         "config.past_actions_droppable is False)")
     if isinstance(past_actions, torch.Tensor):
         check_not_meta("past_actions", past_actions)
     try:
@@ -250,6 +253,28 @@ def check_shift(name: str, value) -> float:
         raise ValueError(f"{name}: expected a timestep shift >= {MIN_SHIFT:g} and <= {MAX_SHIFT:g} (3 in the paper), "
                          f"got {value!r}")
     return x
+
+
+# The release's action-CFG scale on the past actions (inference_action.py: cfg_act_scale=2.0, beside
+# cfg_text_scale=4.0 / cfg_img_scale=2.0, the paper defaults above).
+ACTION_GUIDANCE_SCALE = 2.0
+
+
+def check_action_guidance(value, config: VegaConfig, has_past: bool) -> float:
+    """The effective past-action guidance scale of a call (1 = the stage is off, no extra context).
+
+    None: :data:`ACTION_GUIDANCE_SCALE` for a ``config.past_actions_droppable`` model given past actions, else 1.
+    A scale > 1 is refused for a model without the dropped-past-action context; without past actions (nothing
+    to guide on) the stage is off, as in the release (its ``use_cfg_act`` needs past actions).
+    """
+    if value is None:
+        value = ACTION_GUIDANCE_SCALE if config.past_actions_droppable else 1.0
+    scale = check_scale("action_guidance_scale", value)
+    if scale > 1 and not config.past_actions_droppable:
+        raise ValueError(f"action_guidance_scale: this model was not trained with droppable past actions "
+                         f"(config.past_actions_droppable is False), so it has no context without them; got "
+                         f"{value!r}, pass 1 or None")
+    return scale if has_past else 1.0
 
 
 def check_generator(generator, batch_size: int) -> None:

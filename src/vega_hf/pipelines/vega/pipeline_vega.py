@@ -7,7 +7,8 @@ shift is set on it, and a swapped-in scheduler changes the grid, :mod:`.scheduli
 One call (architecture.md §8), B scenes, N trajectories per scene, T = 8 steps:
   1. every history frame is resized once and goes through the VAE once (posterior mean by default);
   2. each scene's prefix (history + instruction) is prefilled once: one copy of the history shared by the
-     cond / no-text contexts, plus the text-only no-image sequence (:mod:`.prefix_cache`);
+     cond / no-text contexts, plus the text-only no-image sequence and, with past-action guidance, the
+     no-past-action sequence (:mod:`.prefix_cache`);
   3. Euler on the shifted grid (t = 1 is noise), each step ONE forward of the B x contexts x N noisy action
      blocks against the cache, nested CFG with per-token renorm (:mod:`.guidance`); a ``loss_type="epsilon"``
      model's outputs are first turned into velocities (``prediction_to_velocity``), here and for the image;
@@ -19,6 +20,12 @@ One call (architecture.md §8), B scenes, N trajectories per scene, T = 8 steps:
      inference_image); the nesting is the release's ``cfg_renorm_type="text_channel"`` (text renormed per token,
      then action, then image, :func:`~.guidance.guide_image`); defaults 50 points, shift 3, scales 4 / 2 / 2
      (the release's notebook).
+
+Past actions (``config.history_actions="interleave"``): required, unless the model was trained with them as a
+droppable condition (``config.past_actions_droppable``, the release's ``act_cond_dropout_prob``): then a call
+without them plans from the context whose past-action blocks are dropped (what training saw with probability
+``action_dropout_prob``), and a call with them adds a past-action guidance stage (``action_guidance_scale``,
+the release's ``cfg_act_scale``, default 2; 1 evaluates no extra context and is plain conditional sampling).
 
 Planning settings a call leaves out come from the folder's ``sampling`` (model_index.json; e.g. settings tuned
 for a small model on a validation split), then from the paper (:data:`~.input_checks.PAPER_SAMPLING`; the
@@ -48,8 +55,8 @@ from ...models.vega.tokenization import check_tokenizer
 from .folder import FolderFormatMixin
 from .frame_cache import FrameCacheMixin, encode_history_cached
 from .guidance import as_velocity, choose_plans, guide_actions, guide_image
-from .input_checks import (PAPER_SAMPLING, check_call_settings, check_future_settings, check_generator, check_noise,
-                           check_request, check_sampling)
+from .input_checks import (PAPER_SAMPLING, check_action_guidance, check_call_settings, check_future_settings,
+                           check_generator, check_noise, check_request, check_sampling)
 from .output_checks import check_callback, check_callback_output, check_plan_output, check_velocity_output
 from .pipeline_output import VegaPipelineOutput
 from .prefix_cache import CachedEvaluator, build_prefix, scene_sequences
@@ -149,7 +156,8 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
             past = None if past_actions is None else past_actions[b]
             seqs, truncated = scene_sequences(config, self.tokenizer, latents=latents[b], pixels=pixels[b],
                                               instruction=request.instructions[b], past_actions=past,
-                                              future_index=future_index, no_image="no_image" in contexts)
+                                              future_index=future_index, no_image="no_image" in contexts,
+                                              no_past_action="no_past_action" in contexts)
             if truncated:
                 logger.warning(f"instruction[{b}] is longer than config.max_instruction_tokens="
                                f"{config.max_instruction_tokens} tokens and was truncated to that length")
@@ -171,8 +179,9 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
         return {**tensors, **out}
 
     def sample_actions(self, evaluator, table, noise, contexts, num_inference_steps, timestep_shift, text_scale,
-                       image_scale, callback=None, callback_names=()) -> torch.Tensor:
-        """Denoise the (B, N, T, A) action noise against the prefix; returns the normalised plans x0."""
+                       image_scale, callback=None, callback_names=(), action_scale: float = 1.0) -> torch.Tensor:
+        """Denoise the (B, N, T, A) action noise against the prefix; returns the normalised plans x0
+        (``action_scale``: the past-action stage, used when ``contexts`` holds "no_past_action")."""
         config, sched = self.model.config, self.scheduler
         b, n, t, a = noise.shape
         c = len(contexts)
@@ -191,7 +200,8 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
                 raw = evaluator.velocities(chunk).action.to(x.device).reshape(b, c, n, t, a)
                 raw = as_velocity(raw, x[:, None], sched.sigmas[i], config.loss_type)
                 parts = dict(zip(contexts, raw.unbind(1)))
-                v = guide_actions(parts["cond"], parts.get("no_text"), parts.get("no_image"), text_scale, image_scale)
+                v = guide_actions(parts["cond"], parts.get("no_text"), parts.get("no_image"), text_scale, image_scale,
+                                  v_nopast=parts.get("no_past_action"), action_scale=action_scale)
                 check_velocity_output("action", i, raw, v)
                 x = sched.step(v, ts, x).prev_sample
                 x = self._step_end(callback, callback_names, i, ts, {"latents": x})["latents"]
@@ -254,17 +264,20 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
     # ------------------------------------------------------------------------------------------------ inputs
     def check_inputs(self, images, instruction, past_actions, scenes, settings: dict, output_type: str,
                      generate_future_image: bool, future: dict, generator, latents, future_image_latents,
-                     callback_on_step_end, callback_on_step_end_tensor_inputs):
+                     callback_on_step_end, callback_on_step_end_tensor_inputs, action_guidance_scale=None):
         """Check every argument before any model work (``ValueError`` naming the argument).
 
         Returns ``(request, settings, future, latents, future_image_latents, tensor_inputs)``: the per-scene
-        inputs (:class:`~.input_checks.VegaRequest`), the resolved planning and future-image settings, the
-        checked initial noises and the callback's tensor names.
+        inputs (:class:`~.input_checks.VegaRequest`), the resolved planning settings (with the effective
+        ``action_guidance_scale``) and future-image settings, the checked initial noises and the callback's
+        tensor names.
         """
         config = self.model.config
         settings = check_call_settings(settings, self.sampling_defaults, output_type)
         future = check_future_settings(future, config, generate_future_image)
         request = check_request(config, images, instruction, past_actions, scenes)
+        settings["action_guidance_scale"] = check_action_guidance(action_guidance_scale, config,
+                                                                  request.past_deltas is not None)
         b, n = request.batch_size, settings["num_trajectories"]
         check_generator(generator, b)
         latents = check_noise("latents", latents, (b, n, config.action_horizon, config.action_dim))
@@ -292,7 +305,8 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
                  future_text_guidance_scale: float = 4.0, future_image_guidance_scale: float = 2.0,
                  future_action_guidance_scale: float = 2.0, future_frame_index: int | None = None,
                  sample_history_latents: bool = False, use_kv_cache: bool = True, return_dict: bool = True,
-                 callback_on_step_end=None, callback_on_step_end_tensor_inputs: list[str] | None = None):
+                 callback_on_step_end=None, callback_on_step_end_tensor_inputs: list[str] | None = None,
+                 action_guidance_scale: float | None = None):
         """Plan B scenes.
 
         Args:
@@ -313,6 +327,8 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
             past_actions: with ``config.history_actions="interleave"``: raw past deltas (B, K-1, 3) (or
                 (K-1, 3) for one scene), m / m / rad per 0.5 s step, each in the frame of the previous pose
                 (|dx|, |dy| <= 50 m, |dtheta| <= pi); :func:`vega_hf.past_actions_from_poses` computes them.
+                Required unless ``config.past_actions_droppable`` (then None plans from the context with the
+                past actions dropped).
             generate_future_image: also generate the world-model frame after the chosen plan.
             generator: a torch.Generator or one per scene (draw order: history posterior when sampled,
                 action noise, future-image noise).
@@ -337,6 +353,10 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
                 action loop, ``future_image_latents`` (B, C, h, w) in the image loop. Returned tensors replace
                 them. Setting ``pipe._interrupt = True`` stops denoising.
             callback_on_step_end_tensor_inputs: default ``["latents"]``.
+            action_guidance_scale: the past-action CFG stage (the release's ``cfg_act_scale``; 1 ... 20), nested
+                between the text and the image stage; only for a ``config.past_actions_droppable`` model called
+                with ``past_actions`` (otherwise off; > 1 refused for a model without the flag). None: 2 (the
+                release's) for such a model, 1 otherwise; 1 switches it off (no extra context evaluated).
 
         Examples:
         """
@@ -349,14 +369,17 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
                       frame_index=future_frame_index)
         request, settings, future, latents, future_image_latents, names = self.check_inputs(
             images, instruction, past_actions, scenes, settings, output_type, generate_future_image, future,
-            generator, latents, future_image_latents, callback_on_step_end, callback_on_step_end_tensor_inputs)
+            generator, latents, future_image_latents, callback_on_step_end, callback_on_step_end_tensor_inputs,
+            action_guidance_scale)
         self._interrupt = False
         b, n, t, a = request.batch_size, settings["num_trajectories"], config.action_horizon, config.action_dim
         s_text, s_img, f_scales = settings["text_guidance_scale"], settings["image_guidance_scale"], future["scales"]
+        s_act = settings["action_guidance_scale"]
 
         # 1-2. History through the VAE once, prefix of every context prefilled once.
         hist_latents, hist_pixels = self.encode_history(request.frames, sample_history_latents, generator)
-        act_ctx = ["cond"] + (["no_text"] if s_text > 1 else []) + (["no_image"] if s_img > 1 else [])
+        act_ctx = (["cond"] + (["no_text"] if s_text > 1 else []) + (["no_image"] if s_img > 1 else [])
+                   + (["no_past_action"] if s_act > 1 else []))
         needed = set(act_ctx)
         if generate_future_image:
             needed |= {name for name, s in zip(("no_text", "no_image"), f_scales[:2]) if s > 1}
@@ -368,7 +391,7 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
         latents = self.prepare_latents((b, n, t, a), generator, device, latents)
         actions = self.sample_actions(evaluator, table, latents, [c for c in table.names if c in act_ctx],
                                       settings["num_inference_steps"], settings["timestep_shift"], s_text, s_img,
-                                      callback_on_step_end, names).float().cpu()
+                                      callback_on_step_end, names, s_act).float().cpu()
         past = None if request.past_deltas is None else request.past_deltas[:, None]  # (B, 1, K-1, A): per plan
         trajectories = actions_to_plan(actions.double(), config, past)
         check_plan_output(actions, trajectories)  # never a NaN / inf plan, whatever went wrong upstream

@@ -1,16 +1,21 @@
 """The prefix of a planning call: CFG contexts that share one copy of the history, computed once and cached.
 
-Per scene the prefix packs at most two sequences (architecture.md §5, §8):
+Per scene the prefix packs at most three sequences (architecture.md §5, §8):
 
-    seq "cond"      history (per frame: VAE block, ViT block [, past action]) + instruction
-    seq "no_image"  the same with the history images dropped (their RoPE ids still advance) + instruction
+    seq "cond"            history (per frame: VAE block, ViT block [, past action]) + instruction
+    seq "no_image"        the same with the history images dropped (their RoPE ids still advance) + instruction
+    seq "no_past_action"  the history with its past-action blocks dropped (RoPE ids still advance) + instruction
 
 and the CFG contexts are rows of the :class:`~vega_hf.models.vega.packing.PrefixState` over those columns:
 
-    cond      every column of seq "cond"
-    no_text   seq "cond" without its instruction columns; next RoPE id = the instruction's first id (a
-              dropped text block does not advance the counter)
-    no_image  every column of seq "no_image"
+    cond            every column of seq "cond"
+    no_text         seq "cond" without its instruction columns; next RoPE id = the instruction's first id (a
+                    dropped text block does not advance the counter)
+    no_image        every column of seq "no_image"
+    no_past_action  every column of seq "no_past_action" (action guidance, ``config.past_actions_droppable``)
+
+A call without past actions (``config.past_actions_droppable``) drops them in every sequence: its cond context
+is the training sample whose past actions were dropped, token for token, and there is no no-past-action context.
 
 This is exact: the history blocks never attend to the instruction (block lower-triangular mask), so their
 keys / values are the same in the cond and the no-text context, and both contexts read one copy. Each
@@ -33,7 +38,7 @@ from ...models.vega.kv_cache import VegaKVCache
 from ...models.vega.packing import Block, PackedSequence, PrefixState, extend_prefix_state, join, pack
 from ...models.vega.sequence import history_blocks, prompt_block
 
-CONTEXTS = ("cond", "no_text", "no_image")
+CONTEXTS = ("cond", "no_text", "no_image", "no_past_action")
 
 
 @dataclass
@@ -51,25 +56,37 @@ class ContextTable:
 
 
 def scene_sequences(config, tokenizer, *, latents, pixels, instruction, past_actions, future_index,
-                    no_image: bool) -> tuple[list[list[Block]], bool]:
-    """Prefix sequences of one scene ([cond] or [cond, no_image]) and whether the instruction was truncated.
+                    no_image: bool, no_past_action: bool = False) -> tuple[list[list[Block]], bool]:
+    """Prefix sequences of one scene (cond, then no_image and no_past_action when asked for) and whether the
+    instruction was truncated.
 
     Args:
         latents: (K, C, h, w) VAE latents; pixels: (K, 3, H, W) ViT pixels in [-1, 1];
-        past_actions: (K-1, A) normalised deltas or None.
+        past_actions: (K-1, A) normalised deltas or None (interleaved history: every sequence then drops
+            its past-action blocks; ``config.past_actions_droppable`` is checked by the pipeline's inputs).
     """
     text, truncated = prompt_block(config, tokenizer, instruction, future_index)
-    cond = history_blocks(config, latents, pixels, past_actions) + [text]
-    seqs = [cond]
+    drop_past = config.history_actions == "interleave" and past_actions is None
+    if no_past_action and drop_past:
+        raise ValueError("a no-past-action context needs past actions to leave out")
+
+    def history(**drop):
+        return history_blocks(config, latents, pixels, past_actions, **{"drop_past_actions": drop_past, **drop})
+
+    seqs = [history() + [text]]
     if no_image:
-        seqs.append(history_blocks(config, latents, pixels, past_actions, drop_vision=True) + [text])
+        seqs.append(history(drop_vision=True) + [text])
+    if no_past_action:
+        seqs.append(history(drop_past_actions=True) + [text])
     return seqs, truncated
 
 
 def context_state(prefix: PackedSequence, names, scene_first_seq: list[int]) -> PrefixState:
     """Rows of the CFG contexts over an (uncached) packed prefix whose scene b starts at sequence
-    ``scene_first_seq[b]`` with its "cond" sequence, followed by its "no_image" one when present."""
+    ``scene_first_seq[b]`` with its "cond" sequence, followed by its "no_image" and "no_past_action" ones
+    when those contexts are in ``names`` (the order of :func:`scene_sequences`)."""
     base = prefix.prefix_state()
+    own_seq = [n for n in ("no_image", "no_past_action") if n in names]  # contexts with a sequence of their own
     rows, nxt = [], []
     for first in scene_first_seq:
         for name in names:
@@ -81,7 +98,8 @@ def context_state(prefix: PackedSequence, names, scene_first_seq: list[int]) -> 
                 row[text.start:text.stop] = False
                 rows.append(row), nxt.append(torch.as_tensor(text.position))
             else:
-                rows.append(base.visible[first + 1]), nxt.append(base.next_position[first + 1])
+                seq = first + 1 + own_seq.index(name)
+                rows.append(base.visible[seq]), nxt.append(base.next_position[seq])
     return PrefixState(visible=torch.stack(rows), next_position=torch.stack(nxt).long())
 
 
@@ -153,7 +171,8 @@ def build_prefix(model, scenes: list[list[list[Block]]], names, use_cache: bool 
 
     Args:
         scenes: per scene its sequences from :func:`scene_sequences`.
-        names: the contexts to expose (subset of :data:`CONTEXTS`; "no_image" needs the second sequence).
+        names: the contexts to expose (subset of :data:`CONTEXTS`; "no_image" / "no_past_action" need their
+            sequences from :func:`scene_sequences`).
         use_cache: False returns the :class:`RecomputeEvaluator` reference instead.
     """
     names = tuple(n for n in CONTEXTS if n in names)
