@@ -202,3 +202,17 @@ def test_a_model_trained_with_the_flag_plans_with_and_without_past_actions(tmp_p
     old = VegaPipeline.from_pretrained(result.export_dir)
     with pytest.raises(ValueError, match=r"past_actions: required"):
         old(scene, "Turn left at the next intersection.", **kw)
+
+
+def test_plan_command_leaves_past_actions_out_only_for_a_droppable_model():
+    """`vega-hf plan` without --past-poses / --past-actions: None for a droppable model, refused otherwise."""
+    import argparse
+    from types import SimpleNamespace
+
+    from vega_hf.commands.plan import past_actions_from_args
+
+    args = argparse.Namespace(past_poses=None, past_actions=None)
+    droppable = SimpleNamespace(history_actions="interleave", past_actions_droppable=True, num_history_frames=4)
+    assert past_actions_from_args(args, droppable) is None
+    with pytest.raises(ValueError, match="--past-poses"):
+        past_actions_from_args(args, SimpleNamespace(**{**vars(droppable), "past_actions_droppable": False}))

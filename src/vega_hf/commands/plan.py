@@ -189,7 +189,8 @@ def _check_image_extension(path: str, option: str) -> None:
 
 def past_actions_from_args(args, config) -> np.ndarray | None:
     """The (3, 3) raw past deltas of ``--past-poses`` / ``--past-actions``, checked against what the model takes
-    (``config.history_actions``), or None for a model trained without past actions."""
+    (``config.history_actions``), or None for a model trained without past actions or with droppable ones
+    (``config.past_actions_droppable``) when neither option is given."""
     given = next((name for name, value in (("--past-poses", args.past_poses), ("--past-actions", args.past_actions))
                   if value is not None), None)
     if config.history_actions == "none":
@@ -197,6 +198,8 @@ def past_actions_from_args(args, config) -> np.ndarray | None:
             raise ValueError(f"{given}: this model was trained without past actions (history_actions='none'); "
                              "leave it out")
         return None
+    if given is None and getattr(config, "past_actions_droppable", False):
+        return None  # trained with droppable past actions: plans from frames and instruction alone
     if given is None:
         raise ValueError(f"this model takes the ego's past motion (history_actions={config.history_actions!r}): "
                          "give --past-poses (x y heading of the 4 history frames, oldest first) or --past-actions "
