@@ -1,15 +1,23 @@
-"""The README's commands are quiet: no warnings, no library bars, no escape codes in a log, one bar per job.
+"""The README's commands are quiet: no warnings, no library bars, no escape codes in a log, one bar per job; and
+without ``--ray-address`` they never import Ray (nor gradio, which only ``vega-hf serve`` needs).
 
-Each command runs as a subprocess, as a user runs it: stderr captured through a pipe (not a terminal: no
-progress bar may be drawn there, since tqdm's carriage-return redraws fill a log file) or through a
+Each command runs as ``python -m vega_hf ARGS`` does, in a fresh interpreter: stderr goes to a log file (not a
+terminal: no progress bar may be drawn there, since tqdm's carriage-return redraws fill a log file) or to a
 pseudo-terminal (where the job's own bar, and only it, is drawn). ``--verbose`` brings the libraries' bars back.
-Inputs are tiny: a 2 + 1 scene InstructScene-Sim build, 2 examples of its test split with one plan each.
+To pay the imports (seconds) once, one interpreter runs the quiet commands one after another, as a user runs
+them in turn: ``sim build`` and ``evaluate`` in a log, ``evaluate`` on the terminal, ``annotate rule-based``
+in a log. What a library prints only once per process (import-time output; with ``PYTHONWARNINGS=default`` each
+warning once per place) therefore lands in an earlier run's log, and every log is checked. ``--verbose`` runs in
+an interpreter of its own: huggingface_hub reads its bar switch once, at import, as in a user's fresh process.
+Inputs are tiny: a 1 + 1 scene InstructScene-Sim build, 1 example of its test split with one plan, a NAVSIM log
+of 16 frames.
 """
 
 from __future__ import annotations
 
 import argparse
 import fcntl
+import json
 import os
 import pty
 import re
@@ -18,6 +26,7 @@ import struct
 import subprocess
 import sys
 import termios
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -30,6 +39,35 @@ LIBRARY_BARS = ("Loading pipeline components", "Loading weights", "Generating tr
 ESCAPES = re.compile(r"\x1b\[|\r")  # ANSI sequences (tqdm's cursor-up for nested bars) and bar redraws
 # A tqdm bar with a total, as "evaluate:  50%|": group 1 is its description ('' for a bar without one).
 BAR_DESC = re.compile(r"(?:^|[\r\n])([^\r\n|]*?):?\s+\d+%\|")
+TTY = "tty"  # a run's stderr: the pseudo-terminal (else the name of its log file)
+
+# ``python -m vega_hf ARGV`` for each (argv, stdout file, stderr file or fd) in turn, in this interpreter:
+# runpy runs vega_hf/__main__.py as -m does; fds 1 and 2 are pointed at the run's files (sys.stdout / stderr
+# write through them, and isatty() asks the fd each time); the first run that fails stops the rest. After each
+# run, the modules of NEVER_IMPORTED loaded so far are appended to the report file (one JSON list a line).
+DRIVER = textwrap.dedent("""
+    import json, os, runpy, sys
+
+    runs, report, never = json.loads(sys.argv[1])
+    for argv, out, err in runs:
+        for fd, target in ((1, out), (2, err)):
+            new = target if isinstance(target, int) else os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+            os.dup2(new, fd)
+            if new != target:
+                os.close(new)
+        sys.argv, code = ["vega-hf", *argv], 0
+        try:
+            runpy.run_module("vega_hf", run_name="__main__")
+        except SystemExit as exc:
+            code = exc.code
+        sys.stdout.flush()
+        sys.stderr.flush()
+        with open(report, "a") as file:
+            print(json.dumps([name for name in never if name in sys.modules]), file=file)
+        if code:
+            sys.exit(code)
+""")
+NEVER_IMPORTED = ("ray", "gradio")
 
 
 def _env() -> dict:
@@ -41,22 +79,10 @@ def _env() -> dict:
     return env
 
 
-def vega_hf(*args: str, cwd: Path, tty: bool = False) -> tuple[str, str]:
-    """(stdout, stderr) of ``python -m vega_hf ARGS``; stderr is a pipe, or a pseudo-terminal with ``tty``."""
-    cmd = [sys.executable, "-m", "vega_hf", *args]
-    if not tty:
-        # Bytes, decoded here: text=True would turn tqdm's carriage returns into newlines.
-        proc = subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, timeout=300, check=False)
-        out, err = proc.stdout.decode(), proc.stderr.decode(errors="replace")
-        assert proc.returncode == 0, err[-3000:]
-        return out, err
-    master, slave = pty.openpty()
-    # A terminal of 120 x 40: tqdm draws nothing on one of width 0 (a fresh pty's size).
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
-    proc = subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=subprocess.PIPE, stderr=slave)
-    os.close(slave)
+def _drain(master: int, proc: subprocess.Popen) -> bytes:
+    """What the command writes to the terminal, read while it runs (a full pty buffer would block it)."""
     chunks = []
-    while True:  # drain the terminal while the command runs (a full pty buffer would block it)
+    while True:
         ready, _, _ = select.select([master], [], [], 1.0)
         if ready:
             try:
@@ -68,16 +94,38 @@ def vega_hf(*args: str, cwd: Path, tty: bool = False) -> tuple[str, str]:
             chunks.append(data)
         elif proc.poll() is not None:
             break
-    out = proc.stdout.read().decode()
+    return b"".join(chunks)
+
+
+def vega_hf(runs: list[tuple[list[str], bool]], cwd: Path, tag: str) -> list[tuple[str, str, list[str]]]:
+    """(stdout, stderr, the NEVER_IMPORTED modules loaded by then) of each ``python -m vega_hf ARGV`` of ``runs``
+    ((argv, stderr on the terminal?) pairs), run in turn in one fresh interpreter; its files are named ``tag*``
+    in ``cwd``. Output is read as bytes: text mode would turn tqdm's carriage returns into newlines."""
+    master, slave = pty.openpty()
+    # A terminal of 120 x 40: tqdm draws nothing on one of width 0 (a fresh pty's size).
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    spec = [(argv, str(cwd / f"{tag}{i}.out"), slave if tty else str(cwd / f"{tag}{i}.log"))
+            for i, (argv, tty) in enumerate(runs)]
+    report = cwd / f"{tag}.imported.jsonl"
+    with open(cwd / f"{tag}.err", "wb") as start:  # what fails before the first run points fd 2 elsewhere
+        proc = subprocess.Popen([sys.executable, "-c", DRIVER, json.dumps([spec, str(report), NEVER_IMPORTED])],
+                                cwd=cwd, env=_env(), stderr=start, pass_fds=(slave,))
+    os.close(slave)
+    terminal = _drain(master, proc).decode(errors="replace")
     proc.wait(timeout=300)
     os.close(master)
-    err = b"".join(chunks).decode(errors="replace")
-    assert proc.returncode == 0, err[-3000:]
-    return out, err
+    imported = [json.loads(line) for line in report.read_text().splitlines()] if report.exists() else []
+    results = []
+    for (_, out, err), loaded in zip(spec, imported):
+        text = terminal if isinstance(err, int) else Path(err).read_bytes().decode(errors="replace")
+        results.append((Path(out).read_text(), text, loaded))
+    assert proc.returncode == 0 and len(results) == len(runs), ((cwd / f"{tag}.err").read_text()[-3000:],
+                                                                [e[-3000:] for _, e, _ in results])
+    return results
 
 
 def assert_quiet(stderr: str) -> None:
-    """No warning, no library bar and (stderr being a pipe) no bar or escape code at all."""
+    """No warning, no library bar and (stderr being a log) no bar or escape code at all."""
     warnings = [line for line in stderr.splitlines() if re.search(r"warn", line, re.IGNORECASE)]
     assert not warnings, warnings
     assert not [bar for bar in LIBRARY_BARS if bar in stderr], stderr[-2000:]
@@ -90,51 +138,72 @@ def bar_names(stderr: str) -> set[str]:
     return {m.strip() for m in BAR_DESC.findall(stderr)}
 
 
+def _evaluate(work: Path, output: str) -> list[str]:
+    """``vega-hf evaluate`` argv: the embedded model on 1 test example, one plan (one example is enough for the
+    bar: tqdm draws it at 0/1 and again at 1/1, and a per-batch bar would be drawn inside it in between)."""
+    return ["evaluate", "--pipeline", str(EMBEDDED), "--dataset", str(work / "sim"), "--split", "test",
+            "--max-examples", "1", "--batch-size", "1", "--num-trajectories", "1", "--baselines", "constant_velocity",
+            "--output", output]
+
+
 @pytest.fixture(scope="module")
-def sim_split(tmp_path_factory) -> tuple[Path, str]:
-    """``vega-hf sim build --config tiny`` on 2 + 1 scenes (its stderr is checked as well)."""
+def quiet_runs(tmp_path_factory) -> tuple[Path, dict[str, tuple[str, str, list[str]]]]:
+    """(folder, name -> (stdout, stderr, NEVER_IMPORTED modules loaded by then)) of, in one interpreter: ``sim
+    build --config tiny`` on 1 + 1 scenes, ``evaluate`` of its test split in a log, then on the terminal, and
+    ``annotate rule-based`` of a 16-frame NAVSIM log."""
+    from test_navsim_reader import SPLIT, build_log
+
     work = tmp_path_factory.mktemp("quiet")
-    _, err = vega_hf("sim", "build", "--config", "tiny", "--num-train", "2", "--num-test", "1", "--out", "sim",
-                     "--cache-dir", "cache", cwd=work)
-    return work, err
+    build_log(work / "navsim", "log_a", n=16, seed=1)
+    build = ["sim", "build", "--config", "tiny", "--num-train", "1", "--num-test", "1", "--out", "sim",
+             "--cache-dir", "cache"]
+    annotate = ["annotate", "rule-based", "--navsim-root", str(work / "navsim"), "--split", SPLIT, "--out",
+                "rule.jsonl"]
+    runs = {"build": (build, False), "log": (_evaluate(work, "eval_log"), False),
+            "tty": (_evaluate(work, "eval_tty"), True), "annotate": (annotate, False)}
+    return work, dict(zip(runs, vega_hf(list(runs.values()), cwd=work, tag="quiet")))
 
 
-def _evaluate(work: Path, tty: bool = False, verbose: bool = False) -> tuple[str, str]:
-    """``vega-hf evaluate`` of the embedded model on 2 test examples (one plan each, one batch per example;
-    one example with ``verbose``)."""
-    prefix = ("--verbose",) if verbose else ()
-    return vega_hf(*prefix, "evaluate", "--pipeline", str(EMBEDDED), "--dataset", str(work / "sim"), "--split",
-                   "test", "--max-examples", "1" if verbose else "2", "--batch-size", "1", "--num-trajectories",
-                   "1", "--baselines", "constant_velocity", "--output", f"eval_{int(tty)}{int(verbose)}", cwd=work,
-                   tty=tty)
-
-
-def test_sim_build_is_quiet(sim_split):
-    _, err = sim_split
+def test_sim_build_is_quiet(quiet_runs):
+    out, err, _ = quiet_runs[1]["build"]
+    assert re.search(r"saved train: [1-9]\d* rows, test: [1-9]\d* rows", out), (out, err[-2000:])
     assert_quiet(err)
 
 
-def test_evaluate_in_a_log_is_quiet(sim_split):
-    work, _ = sim_split
-    out, err = _evaluate(work)
+def test_evaluate_in_a_log_is_quiet(quiet_runs):
+    out, err, _ = quiet_runs[1]["log"]
     assert "wrote" in out and "vega" in out
     assert_quiet(err)
 
 
-def test_evaluate_on_a_terminal_draws_one_bar_in_examples(sim_split):
-    work, _ = sim_split
-    _, err = _evaluate(work, tty=True)
+def test_evaluate_on_a_terminal_draws_one_bar_in_examples(quiet_runs):
+    out, err, _ = quiet_runs[1]["tty"]
+    assert "wrote" in out
     assert bar_names(err) == {"evaluate"}, repr(err[-2000:])  # no per-batch denoising bar inside it
     assert "example/s" in err or "s/example" in err  # counted in examples
     assert "\x1b[A" not in err  # tqdm moves the cursor up only to redraw a nested bar
     assert not [bar for bar in LIBRARY_BARS if bar in err]
+    assert not re.search("warn", err, re.IGNORECASE)
 
 
-def test_verbose_brings_the_library_bars_back(sim_split):
-    work, _ = sim_split
-    _, err = _evaluate(work, verbose=True)
+def test_annotate_rule_based_in_a_log_is_quiet(quiet_runs):
+    work, runs = quiet_runs
+    assert_quiet(runs["annotate"][1])
+    assert len((work / "rule.jsonl").read_text().splitlines()) > 0
+
+
+def test_commands_without_ray_address_never_import_ray(quiet_runs):
+    """Nor gradio (only ``vega-hf serve`` needs it): checked after each command of the quiet interpreter."""
+    loaded = {name: modules for name, (_, _, modules) in quiet_runs[1].items()}
+    assert loaded == {name: [] for name in quiet_runs[1]}
+
+
+def test_verbose_brings_the_library_bars_back(quiet_runs):
+    work = quiet_runs[0]
+    [(_, err, loaded)] = vega_hf([(["--verbose", *_evaluate(work, "eval_verbose")], False)], cwd=work, tag="verbose")
     assert "Loading pipeline components" in err and "Loading weights" in err
     assert "it/s]" in err or "s/it]" in err  # the per-step denoising bar
+    assert not loaded
 
 
 def test_plan_random_tiny_is_quiet(tmp_path, capsys):

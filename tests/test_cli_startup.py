@@ -1,13 +1,18 @@
-"""`import vega_hf` and `vega-hf --help` stay fast: neither imports torch or transformers (seconds each); commands
-run without --ray-address never import Ray, and nothing but `vega-hf serve` imports gradio."""
+"""`import vega_hf` and `vega-hf --help` stay fast: neither imports torch or transformers (seconds each); the
+model's Auto classes register when the model is imported. Commands run without --ray-address never import Ray,
+and nothing but `vega-hf serve` imports gradio: tests/test_cli_quiet.py checks that after each command it runs.
+
+One fresh interpreter (this test process has imported torch already) checks the help stage, then the Auto
+classes (which import transformers, so they come last); each stage prints one line, "STAGE ok" or its error."""
 
 import subprocess
 import sys
 import textwrap
 
+import pytest
+
 HEAVY = ("torch", "transformers", "ray", "gradio")
 
-# Runs in a fresh interpreter: this test process has imported torch already.
 PROBE = textwrap.dedent("""
     import contextlib, io, runpy, sys
 
@@ -17,60 +22,57 @@ PROBE = textwrap.dedent("""
         loaded = [m for m in HEAVY if m in sys.modules]
         assert not loaded, f"{{stage}} imported {{loaded}}"
 
-    import vega_hf
-    heavy_loaded("import vega_hf")
-    from vega_hf.commands import cli
-    for argv in (["--help"], ["plan", "--help"], ["serve", "--help"], ["instructscene", "build", "--help"], []):
-        parser = cli.build_parser(cli.selected_command(argv))
-        with contextlib.redirect_stdout(io.StringIO()):
+    def help_stage():
+        import vega_hf
+        heavy_loaded("import vega_hf")
+        from vega_hf.commands import cli
+        for argv in (["--help"], ["plan", "--help"], ["serve", "--help"], ["instructscene", "build", "--help"], []):
+            parser = cli.build_parser(cli.selected_command(argv))
+            with contextlib.redirect_stdout(io.StringIO()):
+                try:
+                    parser.parse_args(argv)
+                except SystemExit:
+                    pass
+                parser.format_help()
+            heavy_loaded(f"the parser for {{argv}}")
+        sys.argv = ["vega-hf", "--help"]
+        with contextlib.redirect_stdout(io.StringIO()) as out:
             try:
-                parser.parse_args(argv)
-            except SystemExit:
-                pass
-            parser.format_help()
-        heavy_loaded(f"the parser for {{argv}}")
-    sys.argv = ["vega-hf", "--help"]
-    with contextlib.redirect_stdout(io.StringIO()) as out:
+                runpy.run_module("vega_hf", run_name="__main__")
+            except SystemExit as exc:
+                assert exc.code == 0, exc.code
+        assert "--threads" in out.getvalue()
+        heavy_loaded("python -m vega_hf --help")
+
+    def auto_stage():
+        import vega_hf
+        assert "torch" not in sys.modules and "transformers" not in sys.modules
+        from transformers import AutoConfig, AutoModel
+        from vega_hf import VegaConfig, VegaModel
+        assert AutoConfig.for_model("vega").__class__ is VegaConfig
+        assert AutoModel.from_config(VegaConfig.tiny()).__class__ is VegaModel
+
+    for name, stage in (("help", help_stage), ("auto", auto_stage)):
         try:
-            runpy.run_module("vega_hf", run_name="__main__")
-        except SystemExit as exc:
-            assert exc.code == 0, exc.code
-    assert "--threads" in out.getvalue()
-    heavy_loaded("python -m vega_hf --help")
-    print("ok")
+            stage()
+            print(name, "ok")
+        except Exception as exc:
+            print(name, repr(exc))
 """).format(heavy=HEAVY)
 
 
-def test_import_and_help_load_neither_torch_nor_transformers():
+@pytest.fixture(scope="module")
+def probe() -> dict[str, str]:
+    """Stage name -> "ok" or its error, from one run of PROBE."""
     result = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=120,
                             check=False)
-    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr
+    assert result.returncode == 0, result.stderr[-3000:]
+    return dict(line.split(" ", 1) for line in result.stdout.splitlines())
 
 
-# A whole command run in one process (rule-based annotation of a small tree, then evaluate on the baselines):
-# torch is loaded, Ray and gradio are not.
-RUN_PROBE = textwrap.dedent("""
-    import sys
-    sys.path.insert(0, {tests!r})
-    from test_navsim_reader import SPLIT, build_log
-    from vega_hf.commands.cli import main
-    root = {root!r}
-    build_log(__import__("pathlib").Path(root), "log_a", n=16, seed=1)
-    assert main(["annotate", "rule-based", "--navsim-root", root, "--split", SPLIT, "--out", root + "/a.jsonl",
-                 "--no-progress"]) == 0
-    assert main(["evaluate", "--dataset", "sim", "--sim-config", "tiny", "--max-examples", "2", "--baselines",
-                 "expert", "--output", root + "/eval", "--no-progress"]) == 0
-    loaded = [m for m in ("ray", "gradio") if m in sys.modules]
-    assert not loaded, loaded
-    print("ok")
-""")
+def test_import_and_help_load_neither_torch_nor_transformers(probe):
+    assert probe["help"] == "ok"
 
 
-def test_commands_without_ray_address_never_import_ray(tmp_path):
-    from pathlib import Path
-
-    probe = RUN_PROBE.format(tests=str(Path(__file__).parent), root=str(tmp_path))
-    env = {**__import__("os").environ, "HF_DATASETS_CACHE": str(tmp_path / "hf"), "VEGA_HF_NUM_THREADS": "1"}
-    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, check=False,
-                            env=env)
-    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-2000:]
+def test_import_is_lazy_and_auto_classes_register_when_the_model_is_imported(probe):
+    assert probe["auto"] == "ok"

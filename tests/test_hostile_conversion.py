@@ -21,12 +21,12 @@ Release folders come from the synthetic fixtures of tests/test_conversion_fixtur
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import signal
 import stat
 import subprocess
 import sys
-import textwrap
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -133,38 +133,35 @@ def test_overwrite_of_an_output_that_holds_the_input_is_refused(tmp_path, releas
 
 
 # ----------------------------------------------------------------------------------------- 2. killed runs
-_HANGING_CONVERSION = """
-import sys, time
-import vega_hf.conversion.convert as convert
-from vega_hf.conversion.bagel import convert_bagel
+def _hanging_conversion(src: Path, out: Path, ready: Path) -> None:
+    """Convert ``src`` until the model shards are written, then stop there until killed (runs in a fork)."""
+    from vega_hf.conversion import convert
 
-src, out, ready = sys.argv[1:]
+    def hang(*args, **kwargs):
+        ready.touch()
+        time.sleep(600)
 
-def hang(*args, **kwargs):  # the model shards are written; stop here until killed
-    open(ready, "w").close()
-    time.sleep(600)
-
-convert.convert_flux_vae = hang
-convert_bagel(src, out, act_sizes={act!r}, overrides={overrides!r})
-"""
+    convert.convert_flux_vae = hang  # only in the forked child: this process keeps the real one
+    convert_bagel(src, out, act_sizes=ACT, overrides=SMALL_IMAGES)
 
 
 def test_a_sigkilled_conversion_leaves_a_partial_folder_that_the_next_run_removes(tmp_path, release, caplog):
+    """The conversion runs in a fork of this process (another process, with its own pid, that need not import
+    torch again: seconds saved), SIGKILLed as soon as its model shards are written."""
     out, ready = tmp_path / "out", tmp_path / "ready"
-    script = textwrap.dedent(_HANGING_CONVERSION.format(act=ACT, overrides=SMALL_IMAGES))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    with open(tmp_path / "stderr", "wb") as err:
-        proc = subprocess.Popen([sys.executable, "-c", script, str(release), str(out), str(ready)], env=env,
-                                stderr=err)
+    proc = multiprocessing.get_context("fork").Process(target=_hanging_conversion, args=(release, out, ready))
+    proc.start()
     try:
         deadline = time.monotonic() + 180
-        while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert ready.exists(), (tmp_path / "stderr").read_text()[-3000:] or "no progress in 180 s"
+        while not ready.exists() and proc.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert ready.exists(), f"the conversion exited with {proc.exitcode}" if not proc.is_alive() else \
+            "no progress in 180 s"
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.kill()
-        proc.wait()
+        proc.join()
+    assert proc.exitcode == -signal.SIGKILL
     (left,) = _partials(tmp_path)  # what a SIGKILL leaves: no handler ran
     assert any(left.glob("model/*.safetensors")) and not out.exists()
     with caplog.at_level("INFO", logger="vega_hf.conversion"):

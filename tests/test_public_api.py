@@ -1,10 +1,10 @@
 """The public API at the top of the package and the folder format that does not depend on module paths:
-lazy names, folders written before the package layout, and the hint for a pipeline folder given to VegaModel."""
+lazy names, folders written before the package layout, and the hint for a pipeline folder given to VegaModel.
+(That ``import vega_hf`` loads neither torch nor transformers, and the Auto classes register when the model is
+imported, needs a fresh interpreter: tests/test_cli_startup.py checks both in the one it starts.)"""
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -26,14 +26,6 @@ def test_every_public_name_resolves_to_the_class_of_its_module():
     assert set(vega_hf.__all__) == {"__version__", *vega_hf._EXPORTS} and "VegaPipeline" in dir(vega_hf)
     with pytest.raises(AttributeError, match="no attribute 'Trainer'"):
         vega_hf.Trainer  # noqa: B018
-
-
-def test_import_is_lazy_and_auto_classes_register_when_the_model_is_imported():
-    code = ("import sys, vega_hf; assert 'torch' not in sys.modules and 'transformers' not in sys.modules; "
-            "from transformers import AutoConfig, AutoModel; from vega_hf import VegaModel, VegaConfig; "
-            "assert AutoConfig.for_model('vega').__class__ is VegaConfig; "
-            "assert AutoModel.from_config(VegaConfig.tiny()).__class__ is VegaModel")
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def _plan(pipe, record):
