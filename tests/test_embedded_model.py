@@ -40,7 +40,7 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
 
     pipe = VegaPipeline.from_pretrained(str(ASSET))
     pipe.set_progress_bar_config(disable=True)
-    args = argparse.Namespace(steps=20, image_steps=2, no_future_image=True, seed=0)
+    args = argparse.Namespace(steps=10, image_steps=2, no_future_image=True, seed=0)
     asked, blind = [], []
     for scene in demo.pick_scenes(6, TEST_SEED_START + 40):  # not the scenes the README's demo shows
         requests = [r for r in demo.scene_requests(scene, 4) if r["instruction_source"] != "default"]
@@ -50,9 +50,11 @@ def test_embedded_model_follows_instructions_on_held_out_scenes():
         asked, blind = asked + rows[: len(requests)], blind + rows[len(requests):]
     follows, follows_blind = (np.mean([r["follows"] for r in rows]) for rows in (asked, blind))
     pdms = np.mean([r["pdms"] for r in asked])
-    # Measured (folder defaults: 9 plans, medoid, text guidance 2; one thread): 14 of 18 instructed plans do
-    # what the intent asks (0.78; mostly lane changes and stops, the hardest), 5 of 18 with the default
-    # instruction (0.28), mean PDMS 0.97. The bounds leave 3 plans of slack on each figure.
+    # Measured (folder defaults: 9 plans, medoid, text guidance 2; one thread; sim data 1.1.0, whose
+    # instructions are read off the 4 s the plan covers): 15 of 18 instructed plans do what the intent asks
+    # (0.83), 6 of 18 with the default instruction (0.33), mean PDMS 0.97. On sim data 1.0 (5 s labels) it was
+    # 14 vs 5 of 18, the same with 20 and with 10 action steps (10 here: the claim is about the instruction,
+    # not the step count). The bounds leave 3+ plans of slack on each figure.
     assert len(asked) == 18 and follows >= 0.6 and follows - follows_blind >= 0.3 and pdms >= 0.85, (
         follows, follows_blind, pdms, asked)
 

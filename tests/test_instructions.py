@@ -89,6 +89,21 @@ def test_lane_changes_on_straight_and_curved_roads(width, label):
         assert lab.turn == "straight"
 
 
+@pytest.mark.parametrize("sign", [1, -1])
+def test_a_turn_starting_in_the_last_second_of_the_plan_is_no_lane_change(sign):
+    """Issue 20: at a junction the path runs straight and enters the turn at +3.6 s. Over the 4 s plan horizon
+    (12 poses) the heading change (0.275 rad) is not yet a turn and the end lies 2-4 m to the other side of
+    the constant-curvature arc, which the residual alone read as a lane change; the heading never points
+    that way, so it is none. A lane change on a curve toward the same side still is one."""
+    turn = trajectory(lambda t: 7.5, lambda s: sign * 0.1 if s >= 38.5 else 0.0)[: 4 + ins.PLAN_POSES]  # s=0 at -1.5 s
+    lab = classify_trajectory(turn)
+    assert lab.turn == "straight" and abs(lab.heading_change) > 0.2
+    assert -sign * lab.lateral_residual > ins.LANE_CHANGE_OFFSET  # the other side of the arc
+    assert lab.lane_change == "none", lab
+    change = trajectory(lambda t: 10.0, lambda s: sign / 400, lambda t: -sign * 3.5 * smoothstep(t, 0.0, 3.5))
+    assert classify_trajectory(change[: 4 + ins.PLAN_POSES]).lane_change == ("right" if sign > 0 else "left")
+
+
 def test_frame_invariance_and_velocity_argument():
     traj = trajectory(lambda t: 10.0, lambda s: 0.0, lambda t: 3.5 * smoothstep(t, 0.5, 3.0))
     glob = local_to_global(traj, np.array([4.3e5, 2.1e6, 2.2]))  # NAVSIM-like global coordinates

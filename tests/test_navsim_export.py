@@ -37,7 +37,7 @@ def hand_example(i, size=(64, 36)):
     back = -deltas_to_poses(deltas[:3])[::-1]  # 3 history poses behind t0 on a straight line
     poses = np.concatenate([back, np.zeros((1, 3)), fwd])
     vel = np.array([deltas[2, 0] / 0.5, 0.0])
-    labels = instructions.classify_trajectory(poses, vel).as_dict()
+    labels = instructions.classify_trajectory(poses[: 4 + instructions.PLAN_POSES], vel).as_dict()
     k = np.array([[size[0] * 0.8, 0, size[0] / 2], [0, size[0] * 0.8, size[1] / 2], [0, 0, 1.0]], np.float32)
     r = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], np.float32)
     return {

@@ -2,12 +2,12 @@
 
     vega-hf demo [--scenes 2] [--instructions 4] [--out vega_demo.png] [--pipeline FOLDER]
 
-For each scene (test seeds, never seen in training) it asks for the plan under each of a few instructions
-(the dataset's phrasing of the scene's feasible intents, plus the default instruction), prints a table
-(instruction, what the plan did per the rule-based classifier, whether that is what the intent asks for,
-PDM score against the intent's route) and writes a PNG: the t0 front view with every plan projected, the
-BEV with every plan, and per instruction the generated future image next to the true one (the sim rendered
-from the pose the plan reaches at +4 s).
+For each scene (test seeds, never seen in training) it asks for the plan under each of a few instructions (the
+dataset's phrasing of the scene's feasible intents, plus the default instruction), prints a table
+(instruction, what the plan did per the rule-based classifier over its 4 s, whether that is what the
+instruction asks for, PDM score against the intent's route) and writes a PNG: the t0 front view with every
+plan projected, the BEV with every plan, and per instruction the generated future image next to the true one
+(the sim rendered from the pose the plan reaches at +4 s).
 """
 
 from __future__ import annotations
@@ -90,16 +90,39 @@ def plan_scene(pipe, scene, requests, args):
     return traj[np.arange(len(traj)), np.asarray(out.selected_index)], out.future_images
 
 
+ASKED_HEADER = "does what was asked (plan's labels vs the instruction's)"
+
+
 def describe(labels: dict) -> str:
     return f"{labels['speed']}, {labels['turn']}, lane {labels['lane_change']}"
 
 
+def does_what_was_asked(request: dict, labels: dict) -> bool | None:
+    """Whether a plan's labels are what the request's instruction asks for; None when it asks for nothing.
+
+    A rule-based instruction was rendered from the row's labels (speed, turn, lane change of the expert's 4 s
+    future), so the plan must match all three; a sim phrase states its intent ("Take the next left."), so the
+    plan must satisfy the intent's labels (:func:`vega_hf.sim.config.labels_agree`); the default instruction
+    asks for nothing. This is not agreement with the ground truth on axes nobody asked about."""
+    from ..sim.config import labels_agree
+
+    source = request["instruction_source"]
+    if source == "default":
+        return None
+    if source == "rule_based":
+        return all(labels[a] == request["labels"][a] for a in ("speed", "turn", "lane_change"))
+    return labels_agree(request["intent"], labels)
+
+
 def score_requests(scene, requests, plans) -> list[dict]:
-    """Per instruction: the plan's labels, whether they satisfy the intent, its PDM score on the intent's route."""
+    """Per instruction: the plan's labels, whether they are what the instruction asks for
+    (:func:`does_what_was_asked`, key ``follows``: True / False / None), its PDM score on the intent's route.
+
+    A request whose ``instruction`` was swapped (e.g. for the default instruction, as a control) is still
+    judged on what its ``instruction_source``, ``labels`` and ``intent`` asked for."""
     from ..eval.instruction import plan_labels
     from ..eval.pdm import score_plans
     from ..eval.scene import prepare_scene
-    from ..sim.config import labels_agree
 
     rows = []
     for req, plan in zip(requests, plans):
@@ -107,17 +130,28 @@ def score_requests(scene, requests, plans) -> list[dict]:
         route = req["intent"] if req["instruction_source"] != "default" else "default"
         pdms = float(score_plans(plan[None], prepare_scene(scene.geometry, route)).pdms[0])
         rows.append({"seed": scene.seed, "instruction": req["instruction"], "intent": req["intent"],
-                     "did": describe(labels), "follows": labels_agree(req["intent"], labels), "pdms": pdms})
+                     "did": describe(labels), "follows": does_what_was_asked(req, labels), "pdms": pdms})
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = ["| scene | instruction | intent | the plan did (speed, turn, lane change) | follows | PDMS |",
+    lines = [f"| scene | instruction | intent | the plan did (speed, turn, lane change; 4 s) | {ASKED_HEADER} | PDMS |",
              "|---|---|---|---|---|---|"]
+    shown = {True: "yes", False: "no", None: "– (asks nothing)"}
     for r in rows:
         lines.append(f"| {r['seed']} | {r['instruction']} | {r['intent']} | {r['did']} | "
-                     f"{'yes' if r['follows'] else 'no'} | {100 * r['pdms']:.1f} |")
+                     f"{shown[r['follows']]} | {100 * r['pdms']:.1f} |")
     return "\n".join(lines)
+
+
+def summary_line(rows: list[dict], num_scenes: int) -> str:
+    """The printed summary: how many plans do what their instruction asks, and the mean PDMS."""
+    judged = [r["follows"] for r in rows if r["follows"] is not None]
+    asked = f"{sum(judged)} of {len(judged)}" if judged else "none"
+    return (f"{len(rows)} plans on {num_scenes} held-out scenes: {asked} instructed plans do what was asked (the "
+            "plan's speed / turn / lane-change labels vs those the instruction states: all three for a rule-based "
+            "sentence, the intent's for a sim phrase; the default instruction asks nothing), mean PDMS "
+            f"{100 * np.mean([r['pdms'] for r in rows]):.1f}")
 
 
 def figure(scene, requests, plans, futures, rows):
@@ -160,9 +194,7 @@ def main(args) -> int:
         table += rows
         panels.append(figure(scene, requests, plans, futures, rows))
     print(format_table(table))
-    follows = np.mean([r["follows"] for r in table])
-    print(f"\n{len(table)} plans on {len(scenes)} held-out scenes: {100 * follows:.0f} % do what the intent asks, "
-          f"mean PDMS {100 * np.mean([r['pdms'] for r in table]):.1f}")
+    print("\n" + summary_line(table, len(scenes)))
     save_png(stack_panels(panels, header=f"vega-hf demo: {path.name}"), args.out)
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0

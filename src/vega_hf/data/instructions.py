@@ -5,17 +5,19 @@ rule-based ones: "We classify scenes using speed, acceleration, and turn rate th
 into natural language." This module is that rule set. It looks at **poses only** (plus, optionally, the
 measured ego velocity), so it runs unchanged on NAVSIM logs and on sim expert futures.
 
-Input convention: ``poses`` is the (14, 3) scene trajectory at 2 Hz (t = -1.5 ... +5.0 s), x forward,
-y left, heading CCW radians; row ``current_index`` (3) is t0. Poses in any frame are accepted: they are
-re-expressed in the frame of the t0 pose first (a no-op for ego-frame poses).
+Input convention: ``poses`` is a 2 Hz scene trajectory, x forward, y left, heading CCW radians; row
+``current_index`` (3) is t0 and every row after it is read. A plan covers 4 s, so InstructScene-Sim and the
+instruction-following metric pass the (12, 3) trajectory t = -1.5 ... +4.0 s (``PLAN_POSES`` = 8 future
+poses); so does the NAVSIM path (``vega_hf.data.instructscene.plan_horizon``: the first 12 of its 14 poses). Poses in any frame are accepted: they
+are re-expressed in the frame of the t0 pose first (a no-op for ego-frame poses).
 
 Measured quantities (all from the t0 frame):
 
 - ``v0``: current speed. ``hypot(vx, vy)`` of the given ego velocity, else the backward difference
   ``|p[3] - p[2]| / 0.5 s``.
-- ``v_end``: mean speed over the last two future intervals (t = +4.0 ... +5.0 s).
-- ``heading_change``: heading of the last pose (t = +5 s) relative to t0; divided by the 5 s horizon it is
-  the mean turn rate.
+- ``v_end``: mean speed over the last two future intervals (t = +3.0 ... +4.0 s over 8 future poses).
+- ``heading_change``: heading of the last pose relative to t0; divided by the horizon it is the mean turn
+  rate.
 - ``lateral_residual``: signed lateral offset of the last position from the constant-curvature arc that
   starts at t0 and ends with the final heading. An arc through the origin with heading 0 reaches
   end points whose chord angle is exactly half its heading change, so
@@ -31,18 +33,24 @@ Labels (thresholds are the module constants below):
 | speed | ``accelerate`` | ``v_end - v0 > max(SPEED_DELTA_MIN, SPEED_DELTA_REL * v0)`` |
 | speed | ``decelerate`` | ``v_end - v0 < -max(SPEED_DELTA_MIN, SPEED_DELTA_REL * v0)`` |
 | speed | ``keep_speed`` | otherwise |
-| turn | ``left`` / ``right`` | ``heading_change > TURN_HEADING`` / ``< -TURN_HEADING`` (mean turn rate 0.12 rad/s) |
+| turn | ``left`` / ``right`` | ``heading_change > TURN_HEADING`` / ``< -TURN_HEADING`` (0.15 rad/s over 4 s) |
 | turn | ``straight`` | otherwise |
 | lane_change | ``left`` / ``right`` | ``r > LANE_CHANGE_OFFSET`` / ``r < -LANE_CHANGE_OFFSET`` (see below) |
 | lane_change | ``none`` | otherwise |
 
 A lane change also needs ``abs(heading_change) < LANE_CHANGE_MAX_HEADING`` (a bigger heading change is part of
-a turn) and a path of at least ``LANE_CHANGE_MIN_TRAVEL``.
+a turn), a path of at least ``LANE_CHANGE_MIN_TRAVEL``, and the car must steer toward the new lane: some future
+heading beyond ``LANE_CHANGE_MIN_YAW`` on the side of the residual. The last rule is for junctions: a path that
+runs straight and starts a right turn in the last second (not yet a turn by ``TURN_HEADING``) ends left of
+the constant-curvature arc by 2-4 m, a "left lane change" to the residual, but its heading never points left.
+Measured on 150 InstructScene-Sim test scenes: every expert lane change swings >= 0.09 rad toward its new
+lane; every straight-then-turn path that the residual alone called a lane change swings 0.0 rad.
 
 Known limits (poses carry no map): a lane change that is mostly done by t0 is labelled ``none``; an
-S-bend or a curve that starts mid-horizon at high speed can look like a lane change (the residual of a
-curvature step of ``k`` at mid-path over a path of length ``S`` is about ``k S^2 / 8``). InstructScene-Sim
-bounds road curvature by speed so that this error stays below 1 m.
+S-bend can look like a lane change; a straight path through a junction onto a laterally offset lane is one
+(InstructScene-Sim's junctions connect aligned lanes). A curve that starts mid-horizon toward the residual's
+side at high speed leaves a residual of about ``k S^2 / 8`` (curvature step ``k`` at mid-path, path length
+``S``); InstructScene-Sim bounds road curvature by speed so that this error stays below 1 m.
 """
 
 from __future__ import annotations
@@ -57,13 +65,15 @@ from vega_hf.utils.poses import global_to_local, wrap_angle
 DEFAULT_INSTRUCTION = "Drive smoothly and safely according to the observations."
 
 DT = 0.5  # s between poses
+PLAN_POSES = 8  # future poses a plan covers (+0.5 ... +4.0 s): the horizon sim labels and the metric read
 STOPPED_SPEED = 0.5  # m/s: below this the car counts as standing still
 SPEED_DELTA_MIN = 2.0  # m/s: smallest speed change that counts as speeding up / slowing down
 SPEED_DELTA_REL = 0.2  # ... or this fraction of the current speed, whichever is larger
-TURN_HEADING = 0.6  # rad (~34 deg) of heading change over the future = mean turn rate 0.12 rad/s
+TURN_HEADING = 0.6  # rad (~34 deg) of heading change over the future: 0.15 rad/s over 4 s (0.12 over 5 s)
 LANE_CHANGE_OFFSET = 1.75  # m: half a 3.5 m lane
 LANE_CHANGE_MIN_TRAVEL = 8.0  # m: shorter paths cannot hold a lane change
 LANE_CHANGE_MAX_HEADING = 0.35  # rad: a larger heading change is (part of) a turn, not a lane change
+LANE_CHANGE_MIN_YAW = 0.02  # rad: a lane change points the car toward the new lane at some time (see above)
 
 
 @dataclass(frozen=True)
@@ -147,9 +157,10 @@ def classify_trajectory(poses, velocity=None, current_index: int = 3) -> Instruc
     residual = chord * float(np.sin(np.arctan2(end[1], end[0]) - heading_change / 2)) if chord > 1e-6 else 0.0
     lane_change = "none"
     if turn == "straight" and travel >= LANE_CHANGE_MIN_TRAVEL and abs(heading_change) < LANE_CHANGE_MAX_HEADING:
-        if residual > LANE_CHANGE_OFFSET:
+        headings = wrap_angle(p[current_index + 1:, 2])
+        if residual > LANE_CHANGE_OFFSET and headings.max() > LANE_CHANGE_MIN_YAW:
             lane_change = "left"
-        elif residual < -LANE_CHANGE_OFFSET:
+        elif residual < -LANE_CHANGE_OFFSET and headings.min() < -LANE_CHANGE_MIN_YAW:
             lane_change = "right"
     return InstructionLabels(speed, turn, lane_change, v0, v_end, heading_change, residual)
 

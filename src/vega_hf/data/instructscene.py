@@ -153,9 +153,15 @@ def scale_intrinsic(k: np.ndarray, src_size, dst_size) -> np.ndarray:
     return np.diag([sx, sy, 1.0]) @ np.asarray(k, dtype=np.float64)
 
 
+def plan_horizon(scene: NavsimScene) -> np.ndarray:
+    """The scene's poses up to t0 + 4 s (history + ``PLAN_POSES`` = 8 future poses): what a plan covers and the
+    metric labels, so stored labels and rule-based instructions never describe the log's 5th second."""
+    return np.asarray(scene.poses)[: scene.current_index + 1 + instructions.PLAN_POSES]
+
+
 def rule_based_instruction(scene: NavsimScene, seed: int = 0) -> tuple[dict, str]:
     """(labels dict, rendered instruction) of a scene with the shared annotator; the text is seeded per token."""
-    labels = instructions.classify_trajectory(scene.poses, scene.ego_status()["velocity"])
+    labels = instructions.classify_trajectory(plan_horizon(scene), scene.ego_status()["velocity"])
     return labels.as_dict(), instructions.render_instruction(labels, np.random.default_rng(token_seed(scene.token, seed)))
 
 
@@ -202,7 +208,7 @@ def scene_to_example(scene: NavsimScene, instruction: str, source: str, *, image
     current_src = encoded[scene.current_index][1]  # the calibration is the current frame's
     cal = scene.camera_calibration()
     status = scene.ego_status()
-    labels = instructions.classify_trajectory(scene.poses, status["velocity"]).as_dict()
+    labels = instructions.classify_trajectory(plan_horizon(scene), status["velocity"]).as_dict()
     return {
         "token": scene.token,
         "scene_id": scene.log_name,

@@ -4,7 +4,9 @@ Instruction following: the plan is labelled with the shared rule-based annotator
 (:func:`vega_hf.data.instructions.classify_trajectory`) and the labels (speed, turn, lane change) are compared
 with a target. The annotator reads a 2 Hz trajectory with the 4 history poses first; a plan covers 4 s
 (8 poses), so the runner (:mod:`vega_hf.eval.runner`) labels the ground-truth future over the same 4 s as the
-target (the instruction describes that future; the dataset's labels, read off 5 s, stay in the row).
+target. On InstructScene-Sim (data version >= 1.1.0) a row's stored labels and its instruction are read off
+that same 4 s future, so the target is what the instruction states and ``followed`` means "does what was
+asked" (the expert scores 100 %); NAVSIM rows' labels are read off their 5 s logs and stay in the row.
 
 Two accuracies come out of the same labels:
 

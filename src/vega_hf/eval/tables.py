@@ -88,9 +88,12 @@ def summary_to_markdown(summary: dict, meta: dict | None = None) -> str:
         cells += [_fmt(s["open_loop"].get(c), 1.0, 2) for c in OPEN_LOOP_SHOWN]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     notes = [f"- {name}: {s['description']}" for name, s in summary.items() if s.get("description")]
-    notes.append("- instr. followed: the plan's labels agree with the ground-truth future's on the axes the "
-                 "example's instruction asks for, over the n examples whose instruction asks for any (not the "
-                 "default instruction); all axes / speed / turn / lane change: agreement over every example.")
+    notes.append("- instr. followed: the plan's rule-based labels (speed, turn, lane change over its 4 s) agree with "
+                 "the ground-truth future's over the same 4 s on the axes the example's instruction asks for (all "
+                 "three for a rule-based sentence, the intent's for a sim phrase), over the n examples whose "
+                 "instruction asks for any (not the default instruction); on InstructScene-Sim >= 1.1.0 those "
+                 "labels are the ones the instruction states, so this is \"does what was asked\". all axes / "
+                 "speed / turn / lane change: agreement with the ground truth over every example.")
     if any(s["selection"].startswith("best_of_n") for s in summary.values()):
         notes.append("- best_of_n_*: the best of N plans by the PDM scorer, which reads the scene's "
                      "ground-truth geometry (an oracle selection, reported as such).")

@@ -13,6 +13,17 @@ Train and test use disjoint seed ranges (train ``[train_seed_start, +num_train_s
 ``test_seed_start`` = 10,000,000 by default). Images are rendered at the config's size (256x144 by
 default, 64x36 for ``tiny``). A config's content is part of its name hash and the generator's source hash is
 part of the cache path, so changing a field or the code rebuilds.
+
+Data versions (``DATA_VERSION``; rows of one version are the same on every machine):
+
+- 1.1.0 (issue 20): a row's ``labels`` and its rule-based instruction are read off the plan horizon (+0.5 ...
+  +4.0 s, the 8 poses a plan covers and the instruction-following metric labels), not off the 5 s future; the
+  expert's intents are judged on that horizon too (a turn shows >= 0.7 rad by +4 s, a stop stands still by
+  +4 s, "go straight" crosses the line by +4 s), so some stops and turns that only the 5th second showed are
+  no longer offered; the annotator no longer reads the start of a junction turn as a lane change. The expert's
+  4 s future satisfies its own row's labels and intent on 100 % of the 789 rows of the 200 default test scenes
+  (87.8 % in 1.0.0). ``poses`` still hold 10 future poses (+5 s).
+- 1.0.0: first release.
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ from vega_hf.data.schema import example_features
 from vega_hf.sim.config import SimConfig
 
 TEST_SEED_START = 10_000_000
+DATA_VERSION = "1.1.0"  # see the module docstring for what each version changed
 
 
 @dataclass
@@ -40,7 +52,7 @@ class InstructSceneSimConfig(datasets.BuilderConfig):
     def __post_init__(self):
         super().__post_init__()
         if str(self.version) == "0.0.0":
-            self.version = datasets.Version("1.0.0")
+            self.version = datasets.Version(DATA_VERSION)
         if self.num_train_scenes < 0 or self.num_test_scenes < 0:
             raise ValueError("num_train_scenes and num_test_scenes must be >= 0")
         train = range(self.train_seed_start, self.train_seed_start + self.num_train_scenes)
@@ -75,7 +87,7 @@ class InstructSceneSim(datasets.GeneratorBasedBuilder):
         kwargs.setdefault("hash", source_hash())
         super().__init__(*args, **kwargs)
 
-    VERSION = datasets.Version("1.0.0")
+    VERSION = datasets.Version(DATA_VERSION)
     BUILDER_CONFIG_CLASS = InstructSceneSimConfig
     BUILDER_CONFIGS = [
         InstructSceneSimConfig(name="tiny", num_train_scenes=8, num_test_scenes=4,
@@ -91,8 +103,9 @@ class InstructSceneSim(datasets.GeneratorBasedBuilder):
 
     def _info(self) -> datasets.DatasetInfo:
         return datasets.DatasetInfo(
-            description="InstructScene-Sim: procedural driving scenes with instruction-conditioned expert "
-                        "futures (vega-hf). See model_cards/instructscene-sim.md.",
+            description=f"InstructScene-Sim {DATA_VERSION}: procedural driving scenes with instruction-conditioned "
+                        "expert futures (vega-hf); labels and instructions describe the 4 s plan horizon. See "
+                        "model_cards/instructscene-sim.md.",
             features=example_features(),
         )
 
@@ -119,7 +132,10 @@ CARD_BODY = """# InstructScene-Sim ({config})
 
 Procedural driving scenes with instruction-conditioned expert futures, in the example schema of vega-hf
 (`vega_hf.data.schema.example_features()`), written by `vega_hf.sim.dataset.build` (config `{config}`:
-{description}; {rows}). Every scene is generated from its integer seed and is the same on every machine.
+{description}; {rows}; data version {version}). Every scene is generated from its integer seed and is the same
+on every machine. Since data version 1.1.0 a row's `labels` and instruction describe the expert's future over
+the 4 s plan horizon (8 poses, the horizon the instruction-following metric labels), so the expert follows its
+own instruction on every row; 1.0.0 read them off 5 s (87.8 % of the default test rows agreed).
 The full dataset card (world, intents, expert, annotator, measured properties, limits) is
 `model_cards/instructscene-sim.md` in the vega-hf repository. Load this folder with
 `datasets.load_from_disk(folder)`.
@@ -169,6 +185,7 @@ def build(config_name: str = "default", output_dir: str | None = None, cache_dir
     if output_dir is not None:
         n = sum(len(split) for split in ds.values())
         body = CARD_BODY.format(config=config_name, description=builder.config.description or "custom",
+                                version=DATA_VERSION,
                                 rows=", ".join(f"{name} {len(split):,} rows" for name, split in ds.items()))
         card = dataset_card((config_name,), {config_name: n}, pattern="{split}/*.arrow", body=body)
         with atomic_dir(output_dir) as tmp:

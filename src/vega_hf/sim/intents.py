@@ -5,9 +5,14 @@
 neighbouring lane, for export) to :class:`~vega_hf.sim.expert.Route`. Lane changes and overtakes are
 planned in the Frenet frame of the default route with a lateral target of one lane width.
 
-Feasibility is the planner's own criterion, never the annotator's: a turn is carried out when the heading
-has changed by >= 0.8 rad at +5 s, "go straight" when the front bumper has crossed the stop line, speed
-intents when the target speed differs from v0 by the annotator-independent margin below.
+Feasibility is the planner's own criterion, never the annotator's, but it is judged on the plan horizon
+(+4 s, ``PLAN_INDEX``), the part of the future a plan covers, that the metric labels and that the row's
+instruction describes: a turn is carried out when the heading has changed by >= 0.7 rad at +4 s (the
+annotator calls 0.6 a turn), "go straight" when the front bumper has crossed the stop line by +4 s, a stop when
+the car stands still by ``STOP_BY`` (+4 s), speed intents when the target speed differs from v0 by the
+annotator-independent margin below.
+(Before data version 1.1.0 these were judged at +5 s, so a stop at +4.5 s or a turn that only showed in the
+5th second was asked for but not visible in the 4 s the plan and the metric see.)
 """
 
 from __future__ import annotations
@@ -20,7 +25,9 @@ from vega_hf.sim.profiles import (T_FUT, comfortable, idm_rollout, quartic_speed
                                   standstill)
 from vega_hf.sim.traffic import GREEN, allowed_speed
 
-TURN_COMMIT = 0.8  # rad of heading change by +5 s for a turn to count as carried out
+PLAN_INDEX = 40  # +4.0 s in the 0.1 s grid: the end of the plan horizon (8 poses at 2 Hz)
+TURN_COMMIT = 0.7  # rad (40 deg) of heading change by +4 s for a turn to count as carried out
+STOP_BY = 4.0  # s: a stop intent stands still by then (the end of the plan horizon)
 SPEED_MARGIN = 0.8  # m/s beyond max(2, 0.2 v0) for accelerate / decelerate targets
 LC_MIN_SPEED = 4.0  # m/s: slower than this the ego does not change lanes
 
@@ -183,7 +190,7 @@ def plan_stop(ctx: PlanContext, routes) -> Plan | None:
             if dist < 0.5 or any(a < front < b for a, b in blocked):
                 continue
             t_ref = 1.15 * 2.0 * dist / max(ctx.v0, 0.5)  # a little longer than a constant-deceleration stop
-            for T in sorted(np.arange(1.5, 4.51, 0.5), key=lambda T: abs(T - t_ref))[:4]:
+            for T in sorted(np.arange(1.5, STOP_BY + 0.01, 0.5), key=lambda T: abs(T - t_ref))[:4]:
                 yield (*quintic_stop(ctx.v0, ctx.a0, dist, float(T)), None, None, note, True)
 
     return _first_valid(ctx, C.STOP, route, cands())
@@ -201,12 +208,14 @@ def _plan_turn(ctx: PlanContext, routes, turn: str, intent: str) -> Plan | None:
         entry = s_in if s_in is not None else route.lane_end
 
         def accept(poses, s):
-            return route.s0 + s[-1] + FRONT > entry + 1.0 and abs(heading_change(poses)) < 0.3
+            crossed = route.s0 + s[PLAN_INDEX] + FRONT > entry + 1.0
+            straight = max(abs(heading_change(poses[: PLAN_INDEX + 1])), abs(heading_change(poses))) < 0.3
+            return crossed and straight
     else:
         sign = 1.0 if turn == "left" else -1.0
 
         def accept(poses, s):
-            return sign * heading_change(poses) >= TURN_COMMIT
+            return sign * heading_change(poses[: PLAN_INDEX + 1]) >= TURN_COMMIT
     return _first_valid(ctx, intent, route, _idm_candidates(ctx, route, ctx.v_lim, waits), accept)
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vega_hf.data.instructions import classify_trajectory
+from vega_hf.data.instructions import PLAN_POSES, classify_trajectory
 from vega_hf.utils.poses import global_to_local
 from vega_hf.sim import config as C
 from vega_hf.sim.camera import Camera
@@ -68,8 +68,11 @@ class Scene:
         return np.concatenate([self.history_poses, self.futures[intent]])
 
     def labels(self, intent: str | None = None):
-        """Rule-based annotator labels of the intent's expert future (:class:`InstructionLabels`)."""
-        return classify_trajectory(self.poses(intent), velocity=self.ego_velocity)
+        """Rule-based annotator labels of the intent's expert future over the plan horizon (the first
+        ``PLAN_POSES`` = 8 future poses, +0.5 ... +4.0 s), the horizon a plan covers and the metric labels: an
+        instruction must not describe what only the 5th second shows (:class:`InstructionLabels`)."""
+        return classify_trajectory(self.poses(intent)[: len(self.history_poses) + PLAN_POSES],
+                                   velocity=self.ego_velocity)
 
     # -- rendering ----------------------------------------------------------------------------------------
     def world(self):
