@@ -32,3 +32,20 @@ def data_path(tmp_path_factory):
     path = tmp_path_factory.mktemp("synthetic") / "rows"
     synthetic_rows(8).save_to_disk(str(path))
     return str(path)
+
+
+# pytest-xdist hands whole files to its workers in collection order (--dist loadfile --no-loadscope-reorder in
+# pyproject's addopts). Starting the longest files first, those that run subprocesses (the two-process training
+# run, the CLI interpreters, Ray, Chromium) between in-process ones so that two of them rarely meet, keeps both
+# workers busy to the end; by test count (xdist's default order) these few-test files came last and ran alone.
+LONGEST_FIRST = (
+    "test_recipes.py", "test_pdm_golden.py", "test_cli_quiet.py", "test_release_parity.py", "test_ray_scaleout.py",
+    "test_embedded_model.py", "test_serve_browser.py", "test_pipeline.py", "test_ablations.py", "test_training.py",
+    "test_cli_startup.py", "test_modeling.py", "test_conversion.py", "test_readme.py", "test_hostile_conversion.py",
+    "test_sim_expert.py", "test_instruction_consistency.py", "test_eval_sim.py", "test_past_action_dropout.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the other files keep their order

@@ -24,7 +24,7 @@ from vega_hf.eval.instruction import plan_labels
 from vega_hf.sim import generate_scene, labels_agree
 from vega_hf.sim.dataset import TEST_SEED_START
 
-FAST_SCENES = 120  # ~5-8 s on 2 cores; the slow run covers 400
+FAST_SCENES = 60  # ~3-4 s on 2 cores; the slow run covers 400
 SLOW_SCENES = 400
 
 
@@ -68,10 +68,10 @@ def test_scene_10000000_follows_its_instructions():
 
 
 def test_expert_follows_its_own_instruction():
-    """>= 99 % of test rows. Measured 100 % (496 rows of the first 120 test scenes; 789 rows of the 200 scenes of
-    the default test split). Before issue 20 (labels and instructions read off 5 s, intents judged at +5 s) the
-    same definition gave 89.5 % on these 120 scenes (513 rows), 87.8 % on the 200 (817 rows, the issue's figure)
-    and 87.1 % on 400."""
+    """>= 99 % of test rows. Measured 100 % (251 rows of the first 60 test scenes; 496 rows of 120; 789 rows of
+    the 200 scenes of the default test split). Before issue 20 (labels and instructions read off 5 s, intents
+    judged at +5 s) the same definition gave 94.5 % on these 60 scenes (256 rows), 89.5 % on 120, 87.8 % on the
+    200 (817 rows, the issue's figure) and 87.1 % on 400."""
     rate, n, bad = _consistency(range(TEST_SEED_START, TEST_SEED_START + FAST_SCENES))
     assert n >= 3 * FAST_SCENES
     assert rate >= 0.99, (rate, n, bad[:10])

@@ -153,9 +153,11 @@ def test_overfits_one_batch(tok):
     config = tiny_config()
     model = tiny_model().train()
     packed = training_batch(config, tok, num_samples=1, condition_dropout=False)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
+    # 40 steps at lr 1e-2 take the loss from 3.72 to 0.013 (measured; 100 steps at 3e-3 reached 0.0035): a
+    # model whose gradients do not reach every input (or reach the wrong ones) stays far above a tenth.
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
     losses = []
-    for _ in range(100):
+    for _ in range(40):
         out = model(packed, generator=torch.Generator().manual_seed(0))  # fixed noise: a fixed regression target
         opt.zero_grad()
         out.loss.backward()
