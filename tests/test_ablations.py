@@ -74,6 +74,15 @@ def test_smoke_run_of_every_arm_writes_its_row(smoke):
     assert (settings.out / "comparisons.csv").read_text().count("\n") == 1 + 4 * len(A.COMPARISONS)
 
 
+def test_loss_curve_plots_are_drawn(smoke):
+    """The history arms' curves (the paper's Fig. 5) and every trained arm's action loss, as PNGs."""
+    pytest.importorskip("matplotlib")  # the `study` and `test` extras install it
+    settings, _ = smoke
+    for name in ("ablation_history_loss", "ablation_loss_curves"):
+        png = settings.out / "plots" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+
+
 def test_rerun_skips_finished_runs(smoke):
     settings, _ = smoke
     files = [p for p in (settings.out / "train").rglob("*") if p.is_file()]

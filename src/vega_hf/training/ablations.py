@@ -532,7 +532,8 @@ def plot_loss_curves(curves: list[dict], folder: Path) -> dict[str, Path]:
                     ax.plot(steps, mean, label=ARM_BY_NAME[arm].label)
             ax.set_xlabel("optimiser step")
             ax.set_ylabel(f"{key} (seed mean, running mean of 5 logs)")
-            ax.legend(fontsize=7)
+            if ax.get_lines():  # no finished training yet: an empty panel, not a legend warning
+                ax.legend(fontsize=7)
         fig.tight_layout()
         paths[name] = folder / f"{name}.png"
         fig.savefig(paths[name], dpi=120)
