@@ -21,6 +21,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from vega_hf.commands.cli import library_progress_bars, pipeline_loading_bar
 from vega_hf.training.ablations import (
     StudySettings,
     describe,
@@ -49,6 +50,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="evenly spaced test examples per run (default 400; 0: the whole split)")
     p.add_argument("--shard", default="0/1", help="i/k: run the trained arms with index %% k == i (default 0/1; every seed of an arm on one shard)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 with --smoke or --shard k>1, else 2)")
+    p.add_argument("--verbose", action="store_true",
+                   help="also show the libraries' progress bars (dataset maps such as the VAE latent cache)")
     p.add_argument("--publish", action="store_true",
                    help="copy the tables to model_cards/ and the plots to docs/images/ after gathering")
     return p.parse_args(argv)
@@ -87,6 +90,8 @@ def main(argv=None) -> int:
         return 0
     threads = args.threads or (1 if settings.smoke or settings.shard[1] > 1 else 2)  # tiny models: 1 thread
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    library_progress_bars(args.verbose)  # a study runs for hours into a log: no library bars there unless asked
+    pipeline_loading_bar(args.verbose)
     import torch
 
     torch.set_num_threads(threads)
