@@ -312,8 +312,10 @@ def _model_dir(run: Run, settings: StudySettings) -> Path:
 
 
 def _add_seconds(path: Path, seconds: float) -> None:
+    from ..utils.io import atomic_write_text
+
     total = json.loads(path.read_text())["seconds"] if path.is_file() else 0.0
-    path.write_text(json.dumps({"seconds": round(total + seconds, 2)}))
+    atomic_write_text(path, json.dumps({"seconds": round(total + seconds, 2)}))
 
 
 # ------------------------------------------------------------------------------------------ evaluation

@@ -48,10 +48,11 @@ def _batch(model, rows, indices):
 
 
 def _save_checkpoint(path: Path, model, optimizer, scheduler, step: int) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "step": step}, tmp)
-    tmp.replace(path)  # atomic: a killed run leaves the previous checkpoint
+    from ...utils.io import atomic_path
+
+    with atomic_path(path) as tmp:  # a killed run leaves the previous checkpoint (and no stray temp file)
+        torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(), "step": step}, tmp)
 
 
 def train_vla(model: VlaBaselineModel, rows, settings: VlaTrainSettings, should_stop=None) -> dict:
