@@ -112,12 +112,13 @@ class DataSection:
     precompute_latents: bool = True  # VAE-encode every needed frame once before training (frozen VAE)
     vae_sample: bool = False  # sample the VAE posterior (release) instead of its mean; needs on-the-fly encoding
     num_proc: int | None = None  # processes for building the dataset
-    # Repeat every row whose stored speed label is a key this many times per epoch ({stay_stopped: 3}): a
-    # rarer class gets more gradient without changing the data. Integers >= 1; labels of SPEED_LABELS.
+    # Repeat every row whose stored label is a key this many times per epoch ({stay_stopped: 3}): a rarer class
+    # gets more gradient without changing the data. Keys: a speed label, or "turn:<label>" /
+    # "lane_change:<label>" ("turn:left"); a row matching several keys takes the largest factor. Integers >= 1.
     oversample: dict = field(default_factory=dict)
 
     def validate(self):
-        from ..data.schema import SPEED_LABELS
+        from ..data.schema import LANE_CHANGE_LABELS, SPEED_LABELS, TURN_LABELS
 
         if self.source not in DATA_SOURCES:
             raise ValueError(f"data.source must be one of {list(DATA_SOURCES)}, got {self.source!r}")
@@ -128,9 +129,10 @@ class DataSection:
                              "data.precompute_latents=false")
         if self.max_examples is not None and self.max_examples < 1:
             raise ValueError(f"data.max_examples must be >= 1, got {self.max_examples}")
+        keys = [*SPEED_LABELS, *(f"turn:{v}" for v in TURN_LABELS), *(f"lane_change:{v}" for v in LANE_CHANGE_LABELS)]
         for label, factor in self.oversample.items():
-            if label not in SPEED_LABELS:
-                raise ValueError(f"data.oversample: keys must be speed labels {list(SPEED_LABELS)}, got {label!r}")
+            if label not in keys:
+                raise ValueError(f"data.oversample: keys must be one of {keys}, got {label!r}")
             if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
                 raise ValueError(f"data.oversample.{label} must be an integer >= 1, got {factor!r}")
 

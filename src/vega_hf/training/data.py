@@ -173,10 +173,17 @@ class EpochSampler(torch.utils.data.Sampler):
 
 
 def oversample_repeats(rows, factors: dict) -> list[int] | None:
-    """Per-row repeat counts from ``{speed label: factor}`` and the rows' stored ``labels`` (None if empty)."""
+    """Per-row repeat counts from ``{key: factor}`` (key: a speed label, "turn:<label>" or
+    "lane_change:<label>") and the rows' stored ``labels``: the largest matching factor, else 1 (None if empty)."""
     if not factors:
         return None
-    return [int(factors.get((labels or {}).get("speed"), 1)) for labels in rows["labels"]]
+
+    def repeats(labels) -> int:
+        labels = labels or {}
+        keys = (labels.get("speed"), f"turn:{labels.get('turn')}", f"lane_change:{labels.get('lane_change')}")
+        return max(int(factors.get(k, 1)) for k in keys)
+
+    return [repeats(labels) for labels in rows["labels"]]
 
 
 def derive_seed(seed: int, step: int, index: int, stream: int = 0) -> int:
