@@ -196,12 +196,42 @@ def test_a_model_trained_with_the_flag_plans_with_and_without_past_actions(tmp_p
     with_past = pipe(scene, "Turn left at the next intersection.", past_actions=PAST, **kw)
     assert torch.isfinite(with_past.trajectories).all()
     assert (with_past.actions - alone.actions).abs().max() > 1e-5  # the past actions reach the plan
+    _evaluate_rows_with_and_without_past_actions(pipe, rows)
     # The same folder with the key removed (a config.json written before the flag) refuses the call.
     saved.pop("past_actions_droppable")
     (Path(result.export_dir) / "model" / "config.json").write_text(json.dumps(saved))
     old = VegaPipeline.from_pretrained(result.export_dir)
     with pytest.raises(ValueError, match=r"past_actions: required"):
         old(scene, "Turn left at the next intersection.", **kw)
+
+
+def _evaluate_rows_with_and_without_past_actions(pipe, rows):
+    """`vega-hf evaluate --past-actions both`: the row "vega" plans with each example's past ego deltas, the
+    row "vega_no_past_actions" with none; each is the pipeline's own call with the runner's seed."""
+    from types import SimpleNamespace
+
+    from vega_hf.commands.evaluate import build_methods
+    from vega_hf.eval.baselines import example_past_actions
+
+    examples = [rows[i] for i in range(2)]
+    texts = [ex["instruction"] for ex in examples]
+    args = SimpleNamespace(baselines="", seed=3, num_trajectories=1, past_actions="both")
+    methods = {m.name: m for m in build_methods(args, pipe)}
+    assert list(methods) == ["vega", "vega_no_past_actions"]
+
+    def direct(past):
+        out = pipe(images=[list(ex["history_images"]) for ex in examples], instruction=texts, num_trajectories=1,
+                   past_actions=past, generator=torch.Generator().manual_seed(3))
+        return np.asarray(out.trajectories, dtype=np.float64)
+
+    given = np.stack([example_past_actions(ex) for ex in examples])
+    with_past, without = (np.asarray(methods[name].plan_fn(examples, texts, 1)[0])  # (plans, selected index)
+                          for name in ("vega", "vega_no_past_actions"))
+    np.testing.assert_array_equal(with_past, direct(given))
+    np.testing.assert_array_equal(without, direct(None))
+    assert not np.array_equal(with_past, without)
+    with pytest.raises(ValueError, match="past_actions: expected one of"):
+        build_methods(SimpleNamespace(**{**vars(args), "past_actions": "some"}), pipe)
 
 
 def test_plan_command_leaves_past_actions_out_only_for_a_droppable_model():

@@ -36,6 +36,7 @@ from .ray_options import add_ray_arguments, gpus_per_worker, ray_workers
 
 logger = logging.getLogger(__name__)
 BASELINES = ("expert", "constant_velocity", "default_instruction")
+PAST_ACTIONS = ("given", "none", "both")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the PDM column --select pdm maximises (default pdms)")
     parser.add_argument("--baselines", default=",".join(BASELINES),
                         help=f"comma-separated subset of {BASELINES} ('' for none)")
+    parser.add_argument("--past-actions", choices=PAST_ACTIONS, default="given",
+                        help="for a model trained with interleaved past actions: 'given' (each example's past "
+                             "ego deltas), 'none' (frames and instruction alone; needs a model trained with "
+                             "past_actions_droppable) or 'both' (adds the row vega_no_past_actions; default given)")
     parser.add_argument("--missing-ec", choices=("exclude", "one"), default="exclude",
                         help="EPDMS without a previous frame: drop EC (/14) or count it as 1")
     parser.add_argument("--batch-size", type=int, default=8,
@@ -111,12 +116,21 @@ def build_methods(args, pipe=None) -> list[Method]:
     if "constant_velocity" in wanted:
         methods.append(Method("constant_velocity", constant_velocity_planner,
                               description="current speed, straight ahead"))
+    past = getattr(args, "past_actions", "given")
+    if past not in PAST_ACTIONS:
+        raise ValueError(f"past_actions: expected one of {PAST_ACTIONS}, got {past!r}")
     if pipe is not None:
-        planner = PipelinePlanner(pipe, seed=args.seed)
-        methods.append(Method("vega", planner, "given", args.num_trajectories, "the example's instruction"))
+        planner = PipelinePlanner(pipe, seed=args.seed, past_actions=past != "none")
+        what = " without past actions" if past == "none" else ""
+        methods.append(Method("vega", planner, "given", args.num_trajectories, f"the example's instruction{what}"))
         if "default_instruction" in wanted:
             methods.append(Method("vega_default_instruction", planner, "default", args.num_trajectories,
-                                  "the default instruction in place of the real one"))
+                                  f"the default instruction in place of the real one{what}"))
+        if past == "both":
+            # Its own planner: the runner seeds each planner's calls from the batch index, so this row's noise
+            # does not depend on which other rows are asked for.
+            methods.append(Method("vega_no_past_actions", PipelinePlanner(pipe, seed=args.seed, past_actions=False),
+                                  "given", args.num_trajectories, "the example's instruction, no past actions"))
     return methods
 
 

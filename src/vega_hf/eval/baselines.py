@@ -67,13 +67,15 @@ class PipelinePlanner:
     Calls ``pipe(images=[history frames per example], instruction=[texts], num_trajectories=N,
     generator=torch.Generator().manual_seed(seed + call index), **pipe_kwargs)`` and returns
     ``(out.trajectories, out.selected_index)`` (the latter when the pipeline reports one). A model trained
-    with interleaved past actions also gets each example's past ego deltas (:func:`example_past_actions`).
-    A pipeline without a frame cache gets one (16 frames): examples of one scene come in a row and share history
+    with interleaved past actions also gets each example's past ego deltas (:func:`example_past_actions`),
+    unless ``past_actions=False``: then it plans from frames and instruction alone (models trained with
+    ``past_actions_droppable``; the pipeline refuses the call for others). A pipeline without a frame cache gets one (16 frames): examples of one scene come in a row and share history
     frames, and the cache is exact (``VegaPipeline.enable_frame_cache``).
     """
 
-    def __init__(self, pipe, seed: int = 0, **pipe_kwargs):
+    def __init__(self, pipe, seed: int = 0, past_actions: bool = True, **pipe_kwargs):
         self.pipe = pipe
+        self.past_actions = bool(past_actions)
         if hasattr(pipe, "enable_frame_cache") and getattr(pipe, "frame_cache", None) is None:
             pipe.enable_frame_cache(max_frames=16)
         self.seed = int(seed)
@@ -89,7 +91,8 @@ class PipelinePlanner:
         self.calls += 1
         images = [list(ex["history_images"]) for ex in examples]
         out = self.pipe(images=images, instruction=list(instructions), num_trajectories=num_trajectories,
-                        past_actions=pipeline_past_actions(self.pipe, examples), generator=generator,
+                        past_actions=pipeline_past_actions(self.pipe, examples) if self.past_actions else None,
+                        generator=generator,
                         **self.pipe_kwargs)
         traj = getattr(out, "trajectories", None)
         if traj is None and isinstance(out, (tuple, list)):
