@@ -130,7 +130,8 @@ def build_app(pipeline: str | None = None, device: str | None = None, planner: D
                     seed = gr.Number(DEFAULT_SEED, precision=0, label="sim scene seed", elem_id="seed")
                     files = gr.File(file_count="multiple", label="upload: 4 front frames, oldest first",
                                     elem_id="frames")
-                    poses = gr.Textbox(STRAIGHT_10MS, label="upload: past poses, x y heading x 4 (m, rad)",
+                    poses = gr.Textbox(STRAIGHT_10MS, label="upload: past poses, x y heading x 4 (m, rad); blank: none "
+                                       "(for a model trained to plan without them)",
                                        elem_id="poses")
                     suggested = gr.Dropdown(first, value=None, label="suggested instructions", elem_id="suggested")
                     instruction = gr.Textbox("", label="instruction", placeholder="e.g. Turn left at the junction.",

@@ -134,7 +134,7 @@ def parse_poses(text) -> np.ndarray:
 
 
 def upload_scene(files, poses_text) -> SceneInput:
-    """Four uploaded frames (oldest first) and the ego's past poses as typed."""
+    """Four uploaded frames (oldest first) and the ego's past poses as typed (blank: unknown, ``None``)."""
     from ..utils.poses import global_to_local
 
     files = [f for f in (files or []) if f is not None]
@@ -142,6 +142,9 @@ def upload_scene(files, poses_text) -> SceneInput:
         raise DemoInputError(f"Upload exactly 4 front-camera frames, oldest first (t = -1.5, -1.0, -0.5, 0 s); "
                              f"got {len(files)}.")
     frames = [load_frame(f) for f in files]
+    if not (poses_text or "").strip():  # a model trained with droppable past actions plans without them
+        return SceneInput(frames, None, None, f"4 uploaded frames ({frames[3].size[0]} x {frames[3].size[1]}), "
+                                              "no past poses")
     poses = parse_poses(poses_text)
     local = global_to_local(poses, poses[3])  # into the ego frame at t0
     velocity = np.array([np.hypot(*(local[3, :2] - local[2, :2])) / 0.5, 0.0])

@@ -100,8 +100,14 @@ class DemoPlanner:
         return self.config.world_model != "none"
 
     @property
-    def needs_past(self) -> bool:
+    def reads_past(self) -> bool:
+        """The model takes the ego's past motion (interleaved past actions)."""
         return self.config.history_actions != "none"
+
+    @property
+    def needs_past(self) -> bool:
+        """It cannot plan without it (not trained with the past actions as a droppable condition)."""
+        return self.reads_past and not getattr(self.config, "past_actions_droppable", False)
 
     @property
     def default_trajectories(self) -> int:
@@ -122,9 +128,9 @@ class DemoPlanner:
             if not isinstance(value, (int, np.integer)) or not low <= value <= high:
                 raise DemoInputError(f"The number of {name} must be a whole number in {low} ... {high}, got {value!r}.")
         past = None
-        if self.needs_past:
-            if scene_input.history_poses is None:
-                raise DemoInputError("This model reads the ego's past motion: give the past poses of the 4 frames.")
+        if self.needs_past and scene_input.history_poses is None:
+            raise DemoInputError("This model reads the ego's past motion: give the past poses of the 4 frames.")
+        if self.reads_past and scene_input.history_poses is not None:
             past = np.stack([past_actions_from_poses(scene_input.history_poses)] * len(instructions))
         make_image = future_image and self.has_world_model
         total = steps - 1 + (image_steps - 1 if make_image else 0)
@@ -153,6 +159,8 @@ class DemoPlanner:
 
         intent = scene_input.suggestions.get(text)
         labels = plan_labels(plans[chosen], scene_input.history_poses, scene_input.velocity)
+        if scene_input.history_poses is None and scene_input.velocity is None:
+            labels["speed"] = "unknown (no past poses)"  # speed labels are relative to the current speed
         pdm, route = None, None
         if scene_input.scene is not None:
             from ..eval.pdm import score_plans
