@@ -8,7 +8,8 @@ To pay the imports (seconds) once, one interpreter runs the quiet commands one a
 them in turn: ``sim build`` and ``evaluate`` in a log, ``evaluate`` on the terminal, ``annotate rule-based``
 in a log. What a library prints only once per process (import-time output; with ``PYTHONWARNINGS=default`` each
 warning once per place) therefore lands in an earlier run's log, and every log is checked. ``--verbose`` runs in
-an interpreter of its own: huggingface_hub reads its bar switch once, at import, as in a user's fresh process.
+an interpreter of its own (tests/test_cli_startup.py: it also holds the import probe): huggingface_hub reads its
+bar switch once, at import, as in a user's fresh process.
 Inputs are tiny: a 1 + 1 scene InstructScene-Sim build, 1 example of its test split with one plan, a NAVSIM log
 of 16 frames.
 """
@@ -45,10 +46,13 @@ TTY = "tty"  # a run's stderr: the pseudo-terminal (else the name of its log fil
 # runpy runs vega_hf/__main__.py as -m does; fds 1 and 2 are pointed at the run's files (sys.stdout / stderr
 # write through them, and isatty() asks the fd each time); the first run that fails stops the rest. After each
 # run, the modules of NEVER_IMPORTED loaded so far are appended to the report file (one JSON list a line).
+# ``before`` / ``after``: Python source run in the interpreter before the first run and after the last one
+# (tests/test_cli_startup.py's probe stages ride on the ``--verbose`` interpreter that way).
 DRIVER = textwrap.dedent("""
     import json, os, runpy, sys
 
-    runs, report, never = json.loads(sys.argv[1])
+    runs, report, never, before, after = json.loads(sys.argv[1])
+    exec(before, {"__name__": "before"})
     for argv, out, err in runs:
         for fd, target in ((1, out), (2, err)):
             new = target if isinstance(target, int) else os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
@@ -66,6 +70,7 @@ DRIVER = textwrap.dedent("""
             print(json.dumps([name for name in never if name in sys.modules]), file=file)
         if code:
             sys.exit(code)
+    exec(after, {"__name__": "after"})
 """)
 NEVER_IMPORTED = ("ray", "gradio")
 
@@ -97,10 +102,12 @@ def _drain(master: int, proc: subprocess.Popen) -> bytes:
     return b"".join(chunks)
 
 
-def vega_hf(runs: list[tuple[list[str], bool]], cwd: Path, tag: str) -> list[tuple[str, str, list[str]]]:
+def vega_hf(runs: list[tuple[list[str], bool]], cwd: Path, tag: str, before: str = "",
+            after: str = "") -> list[tuple[str, str, list[str]]]:
     """(stdout, stderr, the NEVER_IMPORTED modules loaded by then) of each ``python -m vega_hf ARGV`` of ``runs``
-    ((argv, stderr on the terminal?) pairs), run in turn in one fresh interpreter; its files are named ``tag*``
-    in ``cwd``. Output is read as bytes: text mode would turn tqdm's carriage returns into newlines."""
+    ((argv, stderr on the terminal?) pairs), run in turn in one fresh interpreter, with the Python source
+    ``before`` run first and ``after`` last; its files are named ``tag*`` in ``cwd``. Output is read as bytes:
+    text mode would turn tqdm's carriage returns into newlines."""
     master, slave = pty.openpty()
     # A terminal of 120 x 40: tqdm draws nothing on one of width 0 (a fresh pty's size).
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
@@ -108,7 +115,7 @@ def vega_hf(runs: list[tuple[list[str], bool]], cwd: Path, tag: str) -> list[tup
             for i, (argv, tty) in enumerate(runs)]
     report = cwd / f"{tag}.imported.jsonl"
     with open(cwd / f"{tag}.err", "wb") as start:  # what fails before the first run points fd 2 elsewhere
-        proc = subprocess.Popen([sys.executable, "-c", DRIVER, json.dumps([spec, str(report), NEVER_IMPORTED])],
+        proc = subprocess.Popen([sys.executable, "-c", DRIVER, json.dumps([spec, str(report), NEVER_IMPORTED, before, after])],
                                 cwd=cwd, env=_env(), stderr=start, pass_fds=(slave,))
     os.close(slave)
     terminal = _drain(master, proc).decode(errors="replace")
@@ -196,14 +203,6 @@ def test_commands_without_ray_address_never_import_ray(quiet_runs):
     """Nor gradio (only ``vega-hf serve`` needs it): checked after each command of the quiet interpreter."""
     loaded = {name: modules for name, (_, _, modules) in quiet_runs[1].items()}
     assert loaded == {name: [] for name in quiet_runs[1]}
-
-
-def test_verbose_brings_the_library_bars_back(quiet_runs):
-    work = quiet_runs[0]
-    [(_, err, loaded)] = vega_hf([(["--verbose", *_evaluate(work, "eval_verbose")], False)], cwd=work, tag="verbose")
-    assert "Loading pipeline components" in err and "Loading weights" in err
-    assert "it/s]" in err or "s/it]" in err  # the per-step denoising bar
-    assert not loaded
 
 
 def test_plan_random_tiny_is_quiet(tmp_path, capsys):

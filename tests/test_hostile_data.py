@@ -12,6 +12,7 @@ Hostile pickles are loaded in a child process: a segfault there is a failing ret
 
 import collections
 import io
+import json
 import pickle
 import re
 import struct
@@ -108,33 +109,48 @@ HOSTILE_PICKLES = {
     "BINBYTES8 claiming 10**12 bytes": (b"\x80\x04\x8e" + (10**12).to_bytes(8, "little") + b".", r"could not"),
 }
 
-# The child loads the file, then reads every element (repr), as `vega-hf annotate` and the builder would.
+# The child loads each file in turn, then reads every element (repr), as `vega-hf annotate` and the builder would;
+# one JSON line per file. One child for all of them pays the interpreter's start once; each file's line is
+# printed before the next is opened, so a crash (segfault, out of memory) on one shows as its missing line and
+# the child's return code, and pytest lives on.
 _CHILD = """
-import sys
+import json, sys
 from vega_hf.data.safe_pickle import UnsafePickleError, load_pickle_file
-try:
-    obj = load_pickle_file(sys.argv[1])
-except UnsafePickleError as exc:
-    print("REFUSED", exc)
-    sys.exit(0)
-print("LOADED", repr(obj)[:200])
+for path in sys.argv[1:]:
+    try:
+        obj = load_pickle_file(path)
+        line = "LOADED " + repr(obj)[:200]
+    except UnsafePickleError as exc:
+        line = "REFUSED " + str(exc)
+    print(json.dumps([path, line]), flush=True)
 """
 
 
-def _load_in_child(path):
-    return subprocess.run([sys.executable, "-c", _CHILD, str(path)], capture_output=True, text=True, timeout=300,
-                          check=False)
+def _load_in_child(*paths):
+    return subprocess.run([sys.executable, "-c", _CHILD, *map(str, paths)], capture_output=True, text=True,
+                          timeout=300, check=False)
+
+
+@pytest.fixture(scope="module")
+def hostile_loads(tmp_path_factory):
+    """name -> (path, the child's line for it or None, the child's return code and stderr)."""
+    folder = tmp_path_factory.mktemp("hostile")
+    paths = {}
+    for i, (name, (data, _)) in enumerate(HOSTILE_PICKLES.items()):
+        paths[name] = folder / f"hostile{i}.pkl"
+        paths[name].write_bytes(data)
+    proc = _load_in_child(*paths.values())
+    lines = dict(json.loads(line) for line in proc.stdout.splitlines())
+    return {name: (path, lines.get(str(path)), proc.returncode, proc.stderr) for name, path in paths.items()}
 
 
 @pytest.mark.parametrize("name", list(HOSTILE_PICKLES))
-def test_unpickler_refuses_hostile_pickle(tmp_path, name):
-    data, reason = HOSTILE_PICKLES[name]
-    path = tmp_path / "hostile.pkl"
-    path.write_bytes(data)
-    proc = _load_in_child(path)
-    assert proc.returncode == 0 and proc.stdout.startswith("REFUSED"), \
-        f"{name}: rc={proc.returncode} stdout={proc.stdout[-300:]!r} stderr={proc.stderr[-500:]!r}"
-    assert str(path) in proc.stdout and re.search(reason, proc.stdout), proc.stdout
+def test_unpickler_refuses_hostile_pickle(hostile_loads, name):
+    reason = HOSTILE_PICKLES[name][1]
+    path, line, returncode, stderr = hostile_loads[name]
+    assert returncode == 0 and line is not None and line.startswith("REFUSED"), \
+        f"{name}: rc={returncode} line={line!r} stderr={stderr[-500:]!r}"
+    assert str(path) in line and re.search(reason, line), line
 
 
 def test_unpickler_size_limit_names_source_and_size():

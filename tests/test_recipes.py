@@ -152,7 +152,7 @@ def test_sigkill_and_restart_equals_uninterrupted_run(data_path, tmp_path):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path):
+def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path, monkeypatch):
     import datasets
     import importlib.util
 
@@ -164,6 +164,9 @@ def test_tune_sampling_scores_the_validation_seeds_as_evaluate_does(tmp_path):
     spec = importlib.util.spec_from_file_location("tune_sampling", ROOT / "recipes" / "tune_sampling.py")
     tune = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tune)
+    # The script gives each job os.cpu_count() // --jobs torch threads: one core here, so that this process keeps
+    # the one thread of tests/conftest.py (two threads spin-wait for each other on a busy 2-core machine).
+    monkeypatch.setattr(tune.os, "cpu_count", lambda: 1)
     # A folder with planning defaults of its own: the grid points must still be read over the paper's settings.
     tiny = random_tiny_pipeline()
     VegaPipeline(**tiny.components, sampling={"num_trajectories": 2, "select": "medoid", "text_guidance_scale": 2.0,
