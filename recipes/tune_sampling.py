@@ -70,7 +70,8 @@ def score(job: tuple) -> dict:
     pipeline, data, settings, seed, threads = job
     import torch
 
-    torch.set_num_threads(threads)
+    if threads is not None:  # a pool worker's share of the cores; None: the caller's own setting, left as it is
+        torch.set_num_threads(threads)
     import datasets
 
     from vega_hf.eval.baselines import PipelinePlanner
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     val = validation_split(args.scenes, out / "validation", args.sim_config, num_proc=args.jobs)
     print(f"validation split: {len(val)} examples from {args.scenes} scenes (seeds {VALIDATION_SEED_START}+)")
-    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    threads = max(1, (os.cpu_count() or 1) // args.jobs) if args.jobs > 1 else None
     jobs = [(args.pipeline, str(out / "validation"), g, args.seed, threads) for g in grid]
     if args.jobs == 1:
         results = [score(job) for job in jobs]
