@@ -1,5 +1,6 @@
 """`vega-hf plan` with the embedded vega-sim pipeline (a model with interleaved past actions): the past motion
-as --past-poses or --past-actions, a one-line error when it is missing, and destination checks."""
+as --past-poses or --past-actions, a one-line error when a model that needs it goes without, and destination
+checks."""
 
 import json
 
@@ -25,12 +26,23 @@ def images(tmp_path_factory):
     return paths
 
 
-def plan_args(images, *extra):
-    return ["plan", "--pipeline", str(embedded_pipeline_path()), "--images", *images, *extra]
+def plan_args(images, *extra, pipeline=None):
+    return ["plan", "--pipeline", str(pipeline or embedded_pipeline_path()), "--images", *images, *extra]
 
 
-def test_missing_past_motion_is_one_line_naming_both_options(images, capsys):
-    assert cli.main(plan_args(images)) == 2
+@pytest.fixture(scope="module")
+def needs_past(tmp_path_factory):
+    """A folder whose model reads past actions and was not trained to go without them (no
+    past_actions_droppable, as every model before the flag)."""
+    from helpers import tiny_pipeline, tiny_tokenizer
+
+    folder = tmp_path_factory.mktemp("needs_past")
+    tiny_pipeline(tiny_tokenizer(), history_actions="interleave").save_pretrained(str(folder))
+    return folder
+
+
+def test_missing_past_motion_is_one_line_naming_both_options(images, needs_past, capsys):
+    assert cli.main(plan_args(images, pipeline=needs_past)) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("vega-hf plan: error: ") and "Traceback" not in err
     assert "--past-poses" in err and "--past-actions" in err and " ".join(PAST_POSES) in err
@@ -65,3 +77,13 @@ def test_bad_destinations_fail_before_planning(images, tmp_path, capsys, option,
     captured = capsys.readouterr()
     assert captured.err.startswith(f"vega-hf plan: error: {option}: ") and expected in captured.err
     assert "Loading" not in captured.err and not captured.out  # nothing was loaded or planned
+
+
+def test_the_embedded_model_plans_from_frames_and_instruction_alone(images, tmp_path):
+    """The embedded vega-sim was trained with the past actions droppable: no --past-poses is needed, and
+    giving them changes the plan."""
+    assert cli.main(plan_args(images, *FAST, "--output", str(tmp_path / "alone.json"))) == 0
+    assert cli.main(plan_args(images, "--past-poses", *PAST_POSES, *FAST, "--output", str(tmp_path / "past.json"))) == 0
+    alone, past = (np.asarray(json.loads((tmp_path / f"{n}.json").read_text())["trajectories"]) for n in ("alone", "past"))
+    assert alone.shape == past.shape == (1, 8, 3) and np.isfinite(alone).all()
+    assert not np.array_equal(alone, past)

@@ -48,11 +48,11 @@ def test_committed_model_cards_parse_and_carry_the_evaluation(card):
     meta = check_card(card)
     assert meta["license"] == "apache-2.0" and meta["library_name"] == "vega-hf"
     assert meta["pipeline_tag"] == "robotics" and meta["datasets"] == ["instructscene-sim"] and "vega" in meta["tags"]
-    # The figures of the card's own table (vega, planner N=9, InstructScene-Sim test; rescored with the issue-17
-    # scorer, model-index at 0.01 points).
-    assert metrics(meta) == {"pdms": 92.67, "epdms": 91.25, "instruction_following": 87.59, "ade": 1.37, "fde": 3.13}
+    # The figures of the card's own table (vega, planner N=9, InstructScene-Sim 1.1.0 test; model-index at 0.01
+    # points).
+    assert metrics(meta) == {"pdms": 90.02, "epdms": 89.94, "instruction_following": 95.5, "ade": 1.39, "fde": 3.28}
     text = card.read_text()
-    assert "| vega | planner (N=9) | 817 | 98.3 | 97.7 | 98.8 | 98.4 | 90.4 | 96.0 | 99.9 | 94.1 | 98.8 | – | 92.7 | 91.2 |" in text
+    assert "| vega | planner (N=9) | 789 | 97.7 | 97.2 | 99.4 | 99.5 | 87.4 | 95.4 | 94.9 | 94.2 | 92.1 | – | 90.0 | 89.9 |" in text
     assert "1 process, no distributed backend, full precision (fp32)" in text and "process(es)" not in text
 
 

@@ -29,7 +29,8 @@ from helpers import INSTRUCTIONS, frames, random_inputs, tiny_pipeline, tiny_tok
 
 DROPPABLE = dict(history_actions="interleave", past_actions_droppable=True)
 PAST = np.array([[1.0, 0.01, 0.0], [1.2, 0.0, 0.02], [1.1, -0.02, 0.01]])  # raw deltas (m, m, rad per 0.5 s)
-EMBEDDED = Path(__file__).resolve().parents[1] / "src" / "vega_hf" / "assets" / "vega-sim" / "model" / "config.json"
+# The config.json of the embedded vega-sim shipped until 2026-12-17 (trained before the flag existed).
+OLD_EMBEDDED = Path(__file__).resolve().parent / "fixtures" / "vega_sim_2026_12" / "config.json"
 
 
 @pytest.fixture(scope="module")
@@ -146,8 +147,8 @@ def test_action_guidance_scale_one_is_plain_conditional_sampling(tok):
 # ---------------------------------------------------------------------------------------- old configs, checks
 
 def test_models_without_the_flag_refuse_as_before(tok):
-    embedded = json.loads(EMBEDDED.read_text())
-    assert "past_actions_droppable" not in embedded  # the embedded vega-sim predates the flag ...
+    embedded = json.loads(OLD_EMBEDDED.read_text())
+    assert "past_actions_droppable" not in embedded  # the earlier embedded vega-sim predates the flag ...
     config = VegaConfig.from_dict(embedded)
     assert config.past_actions_droppable is False
     with pytest.raises(ValueError, match=r"past_actions: required .*past_actions_droppable is False"):

@@ -71,11 +71,13 @@ def scene_requests(scene, max_instructions: int) -> list[dict]:
     return chosen + [default]
 
 
-def plan_scene(pipe, scene, requests, args):
+def plan_scene(pipe, scene, requests, args, past_actions: bool = True):
     """One batched pipeline call for every instruction of a scene -> (plans (R, 8, 3), future images or None).
 
     Sampling settings are the pipeline's own (``sampling_defaults``); with N plans per instruction the plan
-    shown is the one the pipeline chose (``selected_index``), the one its future image follows."""
+    shown is the one the pipeline chose (``selected_index``), the one its future image follows. A model that
+    reads past motion gets the scene's past ego deltas unless ``past_actions=False`` (frames and instruction
+    only: models trained with ``past_actions_droppable``)."""
     import torch
 
     from ..eval.baselines import pipeline_past_actions
@@ -83,7 +85,7 @@ def plan_scene(pipe, scene, requests, args):
     history = list(requests[0]["history_images"])
     out = pipe(images=[history] * len(requests), instruction=[r["instruction"] for r in requests],
                num_inference_steps=args.steps, generate_future_image=not args.no_future_image,
-               future_num_inference_steps=args.image_steps, past_actions=pipeline_past_actions(pipe, requests),
+               future_num_inference_steps=args.image_steps, past_actions=pipeline_past_actions(pipe, requests) if past_actions else None,
                generator=torch.Generator().manual_seed(args.seed),
                output_type="pil")
     traj = np.asarray(out.trajectories)
