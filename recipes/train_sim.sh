@@ -3,8 +3,8 @@
 #   1. InstructScene-Sim "default" (2000 train + 200 test scenes) into the datasets cache
 #   2. a BPE tokenizer on its instruction corpus and the prompt template (recipes/train_tokenizer.py)
 #   3. a small AutoencoderKL on its frames (recipes/train_vae.py)
-#   4. a small Vega on it (recipes/finetune.py --config recipes/configs/sim_vega.yaml), exported as the EMA
-#      pipeline into src/vega_hf/assets/vega-sim
+#   4. a small Vega on it (recipes/finetune.py --config recipes/configs/sim_vega_droppable.yaml), exported as the
+#      EMA pipeline into src/vega_hf/assets/vega-sim
 #   5. `vega-hf evaluate` on the held-out test split, then the model card (model_cards/vega-sim.md); both
 #      plan with the recipe's export.sampling (chosen on validation seeds by recipes/tune_sampling.py)
 #   bash recipes/train_sim.sh [--with-ablation]   # also the no-world-model ablation, same budget, trained alongside
@@ -62,15 +62,15 @@ if [[ $ABLATION == 1 ]]; then
   # Both runs at once, each on half the threads: on a small CPU two single-threaded jobs finish sooner than
   # two two-threaded jobs one after the other (the tiny matrices of this model do not scale with threads).
   half=$(( THREADS > 1 ? THREADS / 2 : 1 ))
-  step "4/5 Vega (recipes/configs/sim_vega.yaml) and, alongside, the no-world-model ablation with the same budget"
+  step "4/5 Vega (recipes/configs/sim_vega_droppable.yaml) and, alongside, the no-world-model ablation (sim_vega.yaml's)"
   train "$half" recipes/configs/sim_vega_no_world_model.yaml "$OUT/run_no_world_model" \
     export.dir="$OUT/no_world_model_pipeline" > "$OUT/run_no_world_model.log" 2>&1 &
   ablation_pid=$!
-  train "$half" recipes/configs/sim_vega.yaml "$OUT/run" export.dir="$ASSET"
+  train "$half" recipes/configs/sim_vega_droppable.yaml "$OUT/run" export.dir="$ASSET"
   wait "$ablation_pid" || { echo "the ablation run failed: see $OUT/run_no_world_model.log" >&2; exit 1; }
 else
-  step "4/5 Vega (recipes/configs/sim_vega.yaml)"
-  train "$THREADS" recipes/configs/sim_vega.yaml "$OUT/run" export.dir="$ASSET"
+  step "4/5 Vega (recipes/configs/sim_vega_droppable.yaml)"
+  train "$THREADS" recipes/configs/sim_vega_droppable.yaml "$OUT/run" export.dir="$ASSET"
 fi
 step "5/5 evaluate on the held-out test split"
 evaluate "$ASSET" "$OUT/eval"

@@ -1,6 +1,6 @@
-# The embedded model (src/vega_hf/assets/vega-sim): a small Vega trained on InstructScene-Sim on a 2-core
-# CPU in about 50 minutes, after recipes/train_sim.sh has built its tokenizer and VAE.
-#   bash recipes/train_sim.sh            (tokenizer -> VAE -> this recipe -> export -> evaluate)
+# The embedded model until 2026-12-17 and the base of its successor (sim_vega_droppable.yaml, which
+# recipes/train_sim.sh trains now) and of the ablation study (ablation_sim.yaml): a small Vega trained on
+# InstructScene-Sim on a 2-core CPU in about 50 minutes, after recipes/train_sim.sh has built its tokenizer and VAE.
 # Departures from the paper recipe, and why:
 # - a small model from scratch (no BAGEL to start from): width 128 (act expert 64), 4 layers, a 2-layer
 #   SigLIP; images at 128 px (VAE: 128x64 -> 8x4 latent tokens; ViT: 112x56 -> 8x4 patches);
