@@ -87,7 +87,7 @@ def test_training_loop_resumes_exactly(rows, tmp_path):
     straight = train_vla(_model(), rows, VlaTrainSettings(**settings, output_dir=str(tmp_path / "a")))
     out = str(tmp_path / "b")
     first = train_vla(_model(), rows, VlaTrainSettings(**settings, output_dir=out), should_stop=lambda step: step == 1)
-    assert first["stopped_early"] and first["step"] == 1 and (tmp_path / "b" / "checkpoint.pt").is_file()
+    assert first["stopped_early"] and first["step"] == 1 and (tmp_path / "b" / "checkpoint" / "model.safetensors").is_file()
     resumed = train_vla(_model(), rows, VlaTrainSettings(**settings, output_dir=out))
     assert resumed["step"] == 2 and not resumed["stopped_early"]
     steps = [json.loads(line)["step"] for line in (tmp_path / "b" / "train_log.jsonl").read_text().splitlines()]

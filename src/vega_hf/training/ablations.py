@@ -5,7 +5,7 @@ a training-data fraction, how its plans are chosen (N and the selection), or the
 (arm, seed, fraction, budget) with a stable name; its training lives in ``<out>/train/<training name>`` (the
 best-of-N arms evaluate the trained models of ``wm_plan_end`` instead of training their own) and its evaluation
 in ``<out>/eval/<run name>``. A run whose ``summary.json`` exists is skipped; a training with a checkpoint is
-resumed (the Vega loop's ``resume=auto``, the VLA loop's ``checkpoint.pt``), an evaluation from its
+resumed (the Vega loop's ``resume=auto``, the VLA loop's ``checkpoint/``), an evaluation from its
 ``progress.jsonl``. :func:`gather` writes ``results.csv`` (one row per run: arm, seed, fraction, steps, every
 metric), ``comparisons.csv`` (per comparison the paper makes, the paired bootstrap of the difference on the
 same test examples, :mod:`vega_hf.eval.bootstrap`), ``ablations.md`` (mean +- std over seeds beside the paper's

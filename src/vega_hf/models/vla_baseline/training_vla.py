@@ -2,8 +2,10 @@
 recipe (:func:`vega_hf.training.components.build_scheduler`), the same steps and batch size as the Vega arms.
 
 Batch ``k`` is drawn from ``numpy.random.default_rng([seed, k])`` (without replacement), so the data order does
-not depend on where a run was resumed. Every ``checkpoint_every`` steps ``checkpoint.pt`` (model, optimiser,
-schedule, step) is written atomically; a run started again resumes from it. The trained model is saved with its
+not depend on where a run was resumed. Every ``checkpoint_every`` steps the folder ``checkpoint/`` is swapped in
+atomically: the weights as ``model.safetensors`` and the optimiser, schedule and step as ``training_state.pt``
+(tensors and plain values only, loaded with ``weights_only=True``, as accelerate's optimiser files in the Vega
+loop); a run started again resumes from it. The trained model is saved with its
 tokenizer to ``<output_dir>/model`` and ``train_log.jsonl`` holds a row every ``log_every`` steps (the Vega loop's
 format: step, loss, action_loss, lr, seconds).
 """
@@ -47,12 +49,28 @@ def _batch(model, rows, indices):
     return inputs
 
 
-def _save_checkpoint(path: Path, model, optimizer, scheduler, step: int) -> None:
-    from ...utils.io import atomic_path
+def _save_checkpoint(folder: Path, model, optimizer, scheduler, step: int) -> None:
+    from safetensors.torch import save_model
 
-    with atomic_path(path) as tmp:  # a killed run leaves the previous checkpoint (and no stray temp file)
-        torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(), "step": step}, tmp)
+    from ...utils.io import atomic_dir
+
+    with atomic_dir(folder) as tmp:  # a killed run leaves the previous checkpoint (and no stray temp folder)
+        save_model(model, str(tmp / "model.safetensors"))  # save_model: tied weights are stored once
+        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": step},
+                   tmp / "training_state.pt")
+
+
+def _load_checkpoint(folder: Path, model, optimizer, scheduler) -> int:
+    """Restore a :func:`_save_checkpoint` folder into the live objects; returns its step."""
+    from safetensors.torch import load_model
+
+    missing, unexpected = load_model(model, str(folder / "model.safetensors"))
+    if missing or unexpected:
+        raise ValueError(f"checkpoint: {folder} does not fit this model (missing {missing}, unexpected {unexpected})")
+    state = torch.load(folder / "training_state.pt", weights_only=True)
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    return int(state["step"])
 
 
 def train_vla(model: VlaBaselineModel, rows, settings: VlaTrainSettings, should_stop=None) -> dict:
@@ -68,13 +86,9 @@ def train_vla(model: VlaBaselineModel, rows, settings: VlaTrainSettings, should_
     torch.manual_seed(settings.seed)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, betas=(0.9, 0.95), weight_decay=0.0)
     scheduler = build_scheduler(optimizer, ScheduleSection(settings.schedule, settings.warmup_steps), settings.steps)
-    ckpt, step = out / "checkpoint.pt", 0
-    if ckpt.is_file():
-        state = torch.load(ckpt, weights_only=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        step = int(state["step"])
+    ckpt, step = out / "checkpoint", 0
+    if (ckpt / "training_state.pt").is_file():
+        step = _load_checkpoint(ckpt, model, optimizer, scheduler)
     model.train()
     start, n = time.perf_counter(), len(rows)
     while step < settings.steps:
