@@ -112,9 +112,14 @@ def test_prompts_are_versioned_and_complete():
     assert motion_hints(labels).startswith("the car keeps its speed (from 8.0 to 8.0 m/s), goes straight")
 
 
-def test_two_stage_conversations(navsim_tree):
-    """Stage 1 shows 4 then 10 more frames in one conversation; stage 2 gets the answers and the hints."""
-    calls = []
+def test_two_stage_conversations(navsim_tree, monkeypatch):
+    """Stage 1 shows 4 then 10 more frames in one conversation; stage 2 gets the answers and the hints, which
+    (like the stored labels) are read off the 4 s a plan covers: history + 8 future poses, not all 10."""
+    import vega_hf.data.vlm_annotate as vlm
+
+    calls, shapes = [], []
+    monkeypatch.setattr(vlm, "classify_trajectory",
+                        lambda poses, velocity=None: shapes.append(np.shape(poses)) or classify_trajectory(poses, velocity))
 
     class Recorder(VLMAnnotator):
         def generate(self, conversations, images, max_new_tokens):
@@ -131,10 +136,11 @@ def test_two_stage_conversations(navsim_tree):
     assert sum(c["type"] == "image" for c in c2[0][3]["content"]) == 10
     stage2_text = c3[1][1]["content"][-1]["text"]
     assert "answer1-1" in stage2_text and "answer2-1" in stage2_text
-    assert motion_hints(classify_trajectory(scenes[1].poses, scenes[1].velocity)) in stage2_text
+    assert shapes == [(12, 3), (12, 3)]
+    assert motion_hints(classify_trajectory(scenes[1].poses[:12], scenes[1].velocity)) in stage2_text
     assert [r.instructions["vlm"] for r in records] == ["answer3-0", "answer3-1"]
     assert records[0].prompt_version == "vlm_v1" and records[0].model_id == "stub"
-    assert records[0].labels == classify_trajectory(scenes[0].poses, scenes[0].velocity).as_dict()
+    assert records[0].labels == classify_trajectory(scenes[0].poses[:12], scenes[0].velocity).as_dict()
 
 
 def test_loads_without_torchvision_and_batches_like_single(tiny_vlm, navsim_tree, fast_prompts):

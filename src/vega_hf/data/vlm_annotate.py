@@ -28,7 +28,7 @@ import yaml
 from PIL import Image
 
 from vega_hf.data.annotations import AnnotationRecord, AnnotationWriter, annotated_tokens
-from vega_hf.data.instructions import InstructionLabels, classify_trajectory
+from vega_hf.data.instructions import PLAN_POSES, InstructionLabels, classify_trajectory
 
 logger = logging.getLogger(__name__)
 
@@ -215,7 +215,9 @@ class VLMAnnotator:
         p = self.prompts
         fmt = {"num_history": NUM_HISTORY, "num_future": NUM_FUTURE, "frame_rate": 2,
                "future_seconds": NUM_FUTURE * 0.5}
-        labels = [classify_trajectory(s.poses, s.velocity) for s in scenes]
+        # Labels and hints off the 4 s a plan covers (history + PLAN_POSES), as the rule-based path and the sim
+        # label them; the VLM still sees all 10 future frames.
+        labels = [classify_trajectory(np.asarray(s.poses)[: NUM_HISTORY + PLAN_POSES], s.velocity) for s in scenes]
         hints = [motion_hints(lb) for lb in labels]
         frames = [[self._image(f) for f in s.frames] for s in scenes]
         if any(len(f) != NUM_HISTORY + NUM_FUTURE for f in frames):
