@@ -3,12 +3,11 @@ plans from frames and instruction alone (speed labels then unknown); one that ne
 
 import numpy as np
 import pytest
+from helpers import tiny_pipeline, tiny_tokenizer
 from PIL import Image
 
 from vega_hf.serve.core import DemoInputError, upload_scene
 from vega_hf.serve.planner import DemoPlanner
-
-from helpers import tiny_pipeline, tiny_tokenizer
 
 POSES = "-15 0 0 -10 0 0 -5 0 0 0 0 0"
 
@@ -32,7 +31,7 @@ def test_a_droppable_model_plans_an_upload_without_past_poses(tmp_path, uploads)
     planner = planner_for(tmp_path, past_actions_droppable=True)
     blank = upload_scene(uploads, "  ")
     assert blank.history_poses is None and blank.velocity is None and "no past poses" in blank.description
-    kw = dict(steps=3, num_trajectories=1, seed=0, future_image=False)
+    kw = {"steps": 3, "num_trajectories": 1, "seed": 0, "future_image": False}
     (alone,) = planner.plan(blank, ["Turn left."], **kw)
     assert alone.plans.shape == (1, 8, 3) and np.isfinite(alone.plans).all()
     assert alone.labels["speed"] == "unknown (no past poses)"  # relative to a current speed nobody gave

@@ -83,9 +83,10 @@ def plan_scene(pipe, scene, requests, args, past_actions: bool = True):
     from ..eval.baselines import pipeline_past_actions
 
     history = list(requests[0]["history_images"])
+    past = pipeline_past_actions(pipe, requests) if past_actions else None
     out = pipe(images=[history] * len(requests), instruction=[r["instruction"] for r in requests],
                num_inference_steps=args.steps, generate_future_image=not args.no_future_image,
-               future_num_inference_steps=args.image_steps, past_actions=pipeline_past_actions(pipe, requests) if past_actions else None,
+               future_num_inference_steps=args.image_steps, past_actions=past,
                generator=torch.Generator().manual_seed(args.seed),
                output_type="pil")
     traj = np.asarray(out.trajectories)

@@ -69,8 +69,9 @@ class PipelinePlanner:
     ``(out.trajectories, out.selected_index)`` (the latter when the pipeline reports one). A model trained
     with interleaved past actions also gets each example's past ego deltas (:func:`example_past_actions`),
     unless ``past_actions=False``: then it plans from frames and instruction alone (models trained with
-    ``past_actions_droppable``; the pipeline refuses the call for others). A pipeline without a frame cache gets one (16 frames): examples of one scene come in a row and share history
-    frames, and the cache is exact (``VegaPipeline.enable_frame_cache``).
+    ``past_actions_droppable``; the pipeline refuses the call for others). A pipeline without a frame cache gets
+    one (16 frames): examples of one scene come in a row and share history frames, and the cache is exact
+    (``VegaPipeline.enable_frame_cache``).
     """
 
     def __init__(self, pipe, seed: int = 0, past_actions: bool = True, **pipe_kwargs):
