@@ -3,8 +3,10 @@ the accelerate launcher configs are valid."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -69,28 +71,115 @@ def test_every_config_runs_two_steps_on_the_tiny_model(path, data_path, tmp_path
             torch.testing.assert_close(p, merged[name], atol=1e-6, rtol=1e-5)
 
 
-def test_two_process_cpu_run_matches_single_process(data_path, tmp_path):
-    """Same global batch of 2: one process with 2 samples (2 forward passes) vs 2 processes with 1 each."""
+def _free_port() -> int:
+    """A port no other test (or xdist worker) holds now: the rendezvous of a two-process run listens on it."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _two_process_overrides(data_path) -> list[str]:
+    """The tiny 3-step run both sides share; each side adds its output folder and per-process batch."""
     common = tiny_overrides(data_path, "", steps=3)
-    common = [o for o in common if not o.startswith("training.output_dir")] + [
+    return [o for o in common if not o.startswith("training.output_dir")] + [
         "training.gradient_accumulation_steps=1", "optim.lr=1e-2", "schedule.warmup_steps=0"]
-    single = load_train_config(None, common + [f"training.output_dir={tmp_path / 'single'}",
-                                               "training.batch_size=2", "training.gradient_accumulation_steps=2"])
+
+
+@pytest.fixture(scope="module")
+def single_process_log(data_path, tmp_path_factory):
+    """One process with the global batch of 2 (2 samples in 2 forward passes): the reference of the two-process
+    runs below."""
+    out = tmp_path_factory.mktemp("single")
+    single = load_train_config(None, _two_process_overrides(data_path) + [
+        f"training.output_dir={out}", "training.batch_size=2", "training.gradient_accumulation_steps=2"])
     TrainingRun(single).run()
-    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false",
-           "PYTHONPATH": str(ROOT / "src")}
-    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
-           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29533",
-           str(ROOT / "recipes" / "finetune.py"), "--config", str(ROOT / "recipes" / "configs" / "sim_tiny.yaml"),
-           *common, f"training.output_dir={tmp_path / 'multi'}", "training.batch_size=1"]
-    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    one, two = _log(tmp_path / "single" / "train_log.jsonl"), _log(tmp_path / "multi" / "train_log.jsonl")
+    return _log(out / "train_log.jsonl")
+
+
+def _assert_matches_single_process(one: list[dict], two: list[dict]) -> None:
     assert [r["step"] for r in two] == [1, 2, 3] and all(r["samples"] == 2 * r["step"] for r in two)
     for a, b in zip(one, two):
         for key in ("loss", "action_loss", "image_loss", "grad_norm"):
             assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), (key, a, b)
     assert one[0]["loss"] != one[2]["loss"]  # the curve moves, so agreement after step 1 means something
+
+
+def _finetune_rank(argv: list[str], report_dir: str) -> None:
+    """One rank of the forked two-process run: the recipe's own ``main`` on its command line, then a note of the
+    process group it trained in (read back by the test: a forked worker's return value is not)."""
+    import torch.distributed as dist
+    from accelerate import PartialState
+
+    assert _load_recipe("finetune").main(argv) == 0
+    state = PartialState()
+    Path(report_dir, f"rank{dist.get_rank()}.json").write_text(json.dumps({
+        "pid": os.getpid(), "backend": dist.get_backend(), "world_size": dist.get_world_size(),
+        "process_index": state.process_index, "distributed_type": state.distributed_type.name}))
+
+
+def _load_recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_two_process_cpu_run_matches_single_process(data_path, tmp_path, monkeypatch, single_process_log):
+    """Same global batch of 2: one process with 2 samples vs 2 DDP processes (gloo, CPU) with 1 each, each rank
+    running recipes/finetune.py's ``main`` with the recipe's config. The ranks are forked from this process by
+    accelerate's ``notebook_launcher`` (torch elastic, as ``accelerate launch`` uses) instead of two fresh
+    interpreters that import the whole stack again (measured under load: 13 s of CPU instead of 38 s); the slow
+    test_accelerate_launch_cli_run_matches_single_process keeps the ``accelerate launch`` command line itself."""
+    import signal
+
+    from accelerate import notebook_launcher
+    from accelerate.state import AcceleratorState, GradientState
+
+    def reset_accelerate():
+        AcceleratorState._reset_state(reset_partial_state=True)
+        GradientState._reset_state()
+
+    # Earlier tests of this worker built an Accelerator: its state (one process) would be inherited by the forked
+    # ranks, and notebook_launcher refuses to start while it exists. Each rank starts as a fresh interpreter would.
+    reset_accelerate()
+    monkeypatch.setenv("ACCELERATE_USE_CPU", "1")  # as the CLI test's environment: DDP over gloo on the CPU
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    argv = ["--config", str(ROOT / "recipes" / "configs" / "sim_tiny.yaml"), *_two_process_overrides(data_path),
+            f"training.output_dir={tmp_path / 'multi'}", "training.batch_size=1"]
+    report = tmp_path / "ranks"
+    report.mkdir()
+    # torch elastic installs its own SIGINT/SIGTERM/... handlers in this process and names them in an environment
+    # variable: later tests keep pytest's handlers and environment (monkeypatch restores the variable).
+    monkeypatch.delenv("TORCHELASTIC_SIGNALS_TO_HANDLE", raising=False)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)}
+    try:
+        notebook_launcher(_finetune_rank, (argv, str(report)), num_processes=2, use_port=str(_free_port()))
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+        reset_accelerate()
+    ranks = [json.loads((report / f"rank{i}.json").read_text()) for i in range(2)]
+    assert [r["process_index"] for r in ranks] == [0, 1]
+    assert all(r["backend"] == "gloo" and r["world_size"] == 2 and r["distributed_type"] == "MULTI_CPU"
+               for r in ranks)
+    assert len({r["pid"] for r in ranks} | {os.getpid()}) == 3  # two forked processes, not this one
+    _assert_matches_single_process(single_process_log, _log(tmp_path / "multi" / "train_log.jsonl"))
+
+
+@pytest.mark.slow
+def test_accelerate_launch_cli_run_matches_single_process(data_path, tmp_path, single_process_log):
+    """The same two-process run through the ``accelerate launch`` command line (fresh interpreters); the forked
+    test_two_process_cpu_run_matches_single_process makes the same checks in a third of the time."""
+    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false",
+           "PYTHONPATH": str(ROOT / "src")}
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+           "--main_process_port", str(_free_port()),
+           str(ROOT / "recipes" / "finetune.py"), "--config", str(ROOT / "recipes" / "configs" / "sim_tiny.yaml"),
+           *_two_process_overrides(data_path), f"training.output_dir={tmp_path / 'multi'}", "training.batch_size=1"]
+    proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    _assert_matches_single_process(single_process_log, _log(tmp_path / "multi" / "train_log.jsonl"))
 
 
 @pytest.mark.parametrize("path", LAUNCHERS, ids=[p.stem for p in LAUNCHERS])

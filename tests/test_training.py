@@ -119,7 +119,7 @@ def test_finetune_help_lists_every_config_field_with_its_help_and_default():
     assert args.config == "a.yaml" and args.lora and not hasattr(args, "training.max_steps")
 
 
-def test_unset_environment_variable_is_refused(monkeypatch, data_path, tmp_path):
+def test_unset_environment_variable_is_refused(monkeypatch):
     monkeypatch.delenv("VEGA_INIT", raising=False)
     cfg = load_train_config("recipes/configs/vega_7b_navsim.yaml")
     assert cfg.model.pretrained == "${VEGA_INIT}"
@@ -271,6 +271,7 @@ def test_kill_and_resume_equals_uninterrupted_run(data_path, tmp_path):
         assert [c.name for c in list_checkpoints(tmp_path / "part")] == [f"step_{kill_at - 1:08d}"]
         part_cfg.training.resume = "auto"
     resumed = TrainingRun(part_cfg)
+    initial = _weights(resumed)  # the seeded initialisation: what a resume that restored nothing would train from
     result = resumed.run()
     assert result.state.step == 8 and result.state.epoch == 1
     a, b = _weights(full), _weights(resumed)
@@ -280,10 +281,10 @@ def test_kill_and_resume_equals_uninterrupted_run(data_path, tmp_path):
     log_full = [json.loads(x) for x in (tmp_path / "full" / "train_log.jsonl").read_text().splitlines()]
     log_part = [json.loads(x) for x in (tmp_path / "part" / "train_log.jsonl").read_text().splitlines()]
     assert [r["loss"] for r in log_full[6:]] == [r["loss"] for r in log_part[-2:]]
-    # A different run really differs (the comparison can fail).
-    other = TrainingRun(tiny_cfg(data_path, tmp_path / "other", 1))
-    other.run()
-    assert not all(torch.equal(a[k], _weights(other)[k]) for k in a)
+    # Each restart trained from its checkpoint on (a run that restored nothing would start again at step 1).
+    assert [r["step"] for r in log_part] == [1, 2, 3, 3, 4, 5, 5, 6, 7, 7, 8]
+    # Other weights really differ (the comparison can fail): the initial ones (no run of its own needed).
+    assert not all(torch.equal(a[k], initial[k]) for k in a)
 
 
 def test_oversampling_repeats_rows_of_a_speed_label_every_epoch(data_path, tmp_path):
