@@ -15,13 +15,15 @@ Rows are built without rendering (``render=False``): labels and text do not depe
 
 from __future__ import annotations
 
+import functools
 import re
+from unittest import mock
 
 import numpy as np
 import pytest
 
 from vega_hf.eval.instruction import plan_labels
-from vega_hf.sim import generate_scene, labels_agree
+from vega_hf.sim import SceneGeometry, generate_scene, labels_agree
 from vega_hf.sim.dataset import TEST_SEED_START
 
 FAST_SCENES = 60  # ~3-4 s on 2 cores; the slow run covers 400
@@ -50,8 +52,18 @@ def row_problems(row) -> list[str]:
     return problems
 
 
+@functools.lru_cache(maxsize=None)
+def scene_rows(seed: int) -> tuple:
+    """The dataset rows of test scene ``seed``, built once per process (scene 10000000 is also the first of the
+    60-scene sample). Their ``geometry`` JSON is left empty: nothing here reads it, and serialising the scene's
+    map for every scene was ~10 % of the test's time; the rows are otherwise the dataset's."""
+    scene = generate_scene(seed)
+    with mock.patch.object(SceneGeometry, "to_dict", lambda self: {}):
+        return tuple(scene.to_examples(render=False))
+
+
 def _consistency(seeds):
-    rows = [r for seed in seeds for r in generate_scene(seed).to_examples(render=False)]
+    rows = [r for seed in seeds for r in scene_rows(seed)]
     bad = [(r["scene_id"], r["intent"], r["instruction_source"], r["instruction"], p)
            for r in rows for p in [row_problems(r)] if p]
     return 1.0 - len(bad) / len(rows), len(rows), bad
@@ -60,7 +72,7 @@ def _consistency(seeds):
 def test_scene_10000000_follows_its_instructions():
     """The issue's example: keep_lane said "Make a right turn and slow down." while its 4 s future ran straight
     (and the 5 s labeller read the start of the turn at 4 s as a left lane change)."""
-    rows = generate_scene(TEST_SEED_START).to_examples(render=False)
+    rows = scene_rows(TEST_SEED_START)
     problems = [(r["intent"], r["instruction"], row_problems(r)) for r in rows if row_problems(r)]
     assert len(rows) >= 3 and not problems, problems
     keep = next(r for r in rows if r["intent"] == "keep_lane")

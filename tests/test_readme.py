@@ -5,10 +5,10 @@ Placeholders that stand for a user's own data are filled from fixtures (the READ
 | README text | filled with |
 |---|---|
 | ``src/vega_hf/assets/vega-sim`` (relative to a clone) | the embedded folder's absolute path |
-| ``/data/openscene`` | an OpenScene tree of 2 sim scenes (``vega-hf sim export-navsim --split navtrain``) |
+| ``/data/openscene`` | an OpenScene tree of 1 sim scene (``vega-hf sim export-navsim --split navtrain``) |
 | ``navtrain_rule.jsonl`` | written by the README's own ``vega-hf annotate rule-based`` command on that tree |
 | ``navtrain_vlm.jsonl`` | a VLM-format annotation file (one instruction per scene; no VLM runs in the tests) |
-| ``num_proc=8`` | ``num_proc=None`` (2 scenes) |
+| ``num_proc=8`` | ``num_proc=None`` (1 scene) |
 
 The ``vega-hf plan ... --past-poses`` command of the README then plans from the image files the blocks wrote.
 """
@@ -44,9 +44,10 @@ def command(prefix: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def openscene(tmp_path_factory):
-    """(root, folder with the two annotation files) for the InstructScene block."""
+    """(root, folder with the two annotation files) for the InstructScene block. One sim scene: its rows (one
+    log per feasible intent) are all the block's build needs, and export, annotation and build scale with it."""
     root = tmp_path_factory.mktemp("openscene")
-    assert cli_main(["sim", "export-navsim", "--out", str(root), "--split", "navtrain", "--num-scenes", "2",
+    assert cli_main(["sim", "export-navsim", "--out", str(root), "--split", "navtrain", "--num-scenes", "1",
                      "--image-size", "64x36"]) == 0
     work = tmp_path_factory.mktemp("annotations")
     argv = command("vega-hf annotate rule-based")

@@ -18,7 +18,10 @@ SIZES = {"num_train_scenes": 2, "num_test_scenes": 1}
 def built(tmp_path_factory):
     b1 = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path_factory.mktemp("c1")), **SIZES)
     b1.download_and_prepare(num_proc=2)
-    b2 = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path_factory.mktemp("c2")), **SIZES)
+    # b2 is only compared on its train split: no test scene to build (a scene's train rows do not depend on
+    # how many test scenes a build has; test_num_proc_and_streaming_give_the_same_rows checks them all)
+    b2 = InstructSceneSim(config_name="tiny", cache_dir=str(tmp_path_factory.mktemp("c2")),
+                          **dict(SIZES, num_test_scenes=0))
     b2.download_and_prepare(num_proc=1)
     return b1, b2
 
