@@ -7,9 +7,10 @@ pseudo-terminal (where the job's own bar, and only it, is drawn). ``--verbose`` 
 To pay the imports (seconds) once, one interpreter runs the quiet commands one after another, as a user runs
 them in turn: ``sim build`` and ``evaluate`` in a log, ``evaluate`` on the terminal, ``annotate rule-based``
 in a log. What a library prints only once per process (import-time output; with ``PYTHONWARNINGS=default`` each
-warning once per place) therefore lands in an earlier run's log, and every log is checked. ``--verbose`` runs in
-an interpreter of its own (tests/test_cli_startup.py: it also holds the import probe): huggingface_hub reads its
-bar switch once, at import, as in a user's fresh process.
+warning once per place) therefore lands in an earlier run's log, and every log is checked. After the last command
+the same interpreter checks that the model's Auto classes registered when the model was imported (the evaluate
+runs imported it through the pipeline folder): no second interpreter importing torch and transformers for that.
+``--verbose`` and the light import probe are in tests/test_cli_startup.py.
 Inputs are tiny: a 1 + 1 scene InstructScene-Sim build, 1 example of its test split with one plan, a NAVSIM log
 of 16 frames.
 """
@@ -47,7 +48,7 @@ TTY = "tty"  # a run's stderr: the pseudo-terminal (else the name of its log fil
 # write through them, and isatty() asks the fd each time); the first run that fails stops the rest. After each
 # run, the modules of NEVER_IMPORTED loaded so far are appended to the report file (one JSON list a line).
 # ``before`` / ``after``: Python source run in the interpreter before the first run and after the last one
-# (tests/test_cli_startup.py's probe stages ride on the ``--verbose`` interpreter that way).
+# (the Auto classes stage rides on the quiet interpreter that way).
 DRIVER = textwrap.dedent("""
     import json, os, runpy, sys
 
@@ -73,6 +74,20 @@ DRIVER = textwrap.dedent("""
     exec(after, {"__name__": "after"})
 """)
 NEVER_IMPORTED = ("ray", "gradio")
+
+# Run after the last command (DRIVER's ``after``): writes "auto ok" or its error to the file named by RESULTS.
+AUTO_STAGE = textwrap.dedent("""
+    try:
+        from transformers import AutoConfig, AutoModel
+        from vega_hf import VegaConfig, VegaModel
+        assert AutoConfig.for_model("vega").__class__ is VegaConfig
+        assert AutoModel.from_config(VegaConfig.tiny()).__class__ is VegaModel
+        line = "auto ok"
+    except Exception as exc:
+        line = "auto " + repr(exc)
+    with open({results!r}, "w") as file:
+        print(line, file=file)
+""")
 
 
 def _env() -> dict:
@@ -157,7 +172,7 @@ def _evaluate(work: Path, output: str) -> list[str]:
 def quiet_runs(tmp_path_factory) -> tuple[Path, dict[str, tuple[str, str, list[str]]]]:
     """(folder, name -> (stdout, stderr, NEVER_IMPORTED modules loaded by then)) of, in one interpreter: ``sim
     build --config tiny`` on 1 + 1 scenes, ``evaluate`` of its test split in a log, then on the terminal, and
-    ``annotate rule-based`` of a 16-frame NAVSIM log."""
+    ``annotate rule-based`` of a 16-frame NAVSIM log; then the Auto classes stage (its line in auto.txt)."""
     from test_navsim_reader import SPLIT, build_log
 
     work = tmp_path_factory.mktemp("quiet")
@@ -168,7 +183,8 @@ def quiet_runs(tmp_path_factory) -> tuple[Path, dict[str, tuple[str, str, list[s
                 "rule.jsonl"]
     runs = {"build": (build, False), "log": (_evaluate(work, "eval_log"), False),
             "tty": (_evaluate(work, "eval_tty"), True), "annotate": (annotate, False)}
-    return work, dict(zip(runs, vega_hf(list(runs.values()), cwd=work, tag="quiet")))
+    after = AUTO_STAGE.format(results=str(work / "auto.txt"))
+    return work, dict(zip(runs, vega_hf(list(runs.values()), cwd=work, tag="quiet", after=after)))
 
 
 def test_sim_build_is_quiet(quiet_runs):
@@ -203,6 +219,12 @@ def test_commands_without_ray_address_never_import_ray(quiet_runs):
     """Nor gradio (only ``vega-hf serve`` needs it): checked after each command of the quiet interpreter."""
     loaded = {name: modules for name, (_, _, modules) in quiet_runs[1].items()}
     assert loaded == {name: [] for name in quiet_runs[1]}
+
+
+def test_import_is_lazy_and_auto_classes_register_when_the_model_is_imported(quiet_runs):
+    # Lazy: tests/test_cli_startup.py checks that `import vega_hf` loads neither torch nor transformers; here,
+    # in an interpreter that imported the model only through the commands, the Auto classes know it.
+    assert (quiet_runs[0] / "auto.txt").read_text().strip() == "auto ok"
 
 
 def test_plan_random_tiny_is_quiet(tmp_path, capsys):

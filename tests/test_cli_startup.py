@@ -1,22 +1,27 @@
-"""`import vega_hf` and `vega-hf --help` stay fast: neither imports torch or transformers (seconds each); the
-model's Auto classes register when the model is imported; `--verbose` brings the libraries' bars back. Commands
-run without --ray-address never import Ray, and nothing but `vega-hf serve` imports gradio:
-tests/test_cli_quiet.py checks that after each command it runs.
+"""`import vega_hf` and `vega-hf --help` stay fast: neither imports torch or transformers (seconds each);
+`--verbose` brings the libraries' bars back. Commands run without --ray-address never import Ray, and nothing
+but `vega-hf serve` imports gradio: tests/test_cli_quiet.py checks that after each command it runs (and, in its
+interpreter, that the model's Auto classes register when the model is imported).
 
-One fresh interpreter (this test process has imported torch already) runs, in turn: the help stage (which loads
-numpy and the standard library only, so the command after it starts as in a user's fresh process), then
-``python -m vega_hf --verbose evaluate`` as tests/test_cli_quiet.py runs its commands (huggingface_hub reads its
-bar switch once, at import: this needs an interpreter where no quiet command ran), then the Auto classes stage
-(the evaluate run imported the model through the pipeline folder). Each stage writes one line, "STAGE ok" or its
-error. Sharing the interpreter pays the imports of torch, transformers and diffusers once instead of twice."""
+The help stage needs an interpreter of its own (this test process has imported torch already), but a light one:
+it loads numpy and the standard library only (~0.3 s of CPU). The ``--verbose`` run needs no fresh interpreter,
+only libraries that were imported without their bar switches set: it runs in a fork of this process (which has
+imported torch, transformers and diffusers already: ~10 s of CPU saved against a fresh interpreter), after a
+quiet ``sim build`` in the same child has switched every bar off, as an in-process caller's quiet command would.
+"""
 
+import multiprocessing
+import os
+import subprocess
+import sys
 import textwrap
+from pathlib import Path
 
-import pytest
-from test_cli_quiet import _evaluate, vega_hf
+from test_cli_quiet import NEVER_IMPORTED, _env, _evaluate
 
 HEAVY = ("torch", "transformers", "ray", "gradio")
 
+# Prints "help ok", or the first failure.
 HELP_STAGE = textwrap.dedent("""
     import contextlib, io, runpy, sys
 
@@ -47,59 +52,92 @@ HELP_STAGE = textwrap.dedent("""
                 assert exc.code == 0, exc.code
         assert "--threads" in out.getvalue()
         heavy_loaded("python -m vega_hf --help")
-""")
 
-AUTO_STAGE = textwrap.dedent("""
-    def auto_stage():
-        from transformers import AutoConfig, AutoModel
-        from vega_hf import VegaConfig, VegaModel
-        assert AutoConfig.for_model("vega").__class__ is VegaConfig
-        assert AutoModel.from_config(VegaConfig.tiny()).__class__ is VegaModel
-""")
-
-# Runs one stage's function and appends its line to the results file.
-RECORD = textwrap.dedent("""
     try:
-        {name}_stage()
-        line = "{name} ok"
+        help_stage()
+        print("help ok")
     except Exception as exc:
-        line = "{name} " + repr(exc)
-    with open({results!r}, "a") as file:
-        print(line, file=file)
-""")
+        print("help " + repr(exc))
+""").format(heavy=HEAVY)
 
 
-@pytest.fixture(scope="module")
-def probe(tmp_path_factory) -> dict[str, str]:
-    """Stage name ("help", "verbose", "auto") -> "ok" or its error for the probe stages; the verbose run's
-    (stdout, stderr, NEVER_IMPORTED modules loaded by then) under "verbose"."""
-    from vega_hf.commands import cli
-
-    work = tmp_path_factory.mktemp("startup")
-    # The evaluate run's input (a 1 + 1 scene sim build), made in this process: its output is not under test here
-    # (tests/test_cli_quiet.py runs the same build in its fresh interpreter).
-    assert cli.main(["sim", "build", "--config", "tiny", "--num-train", "1", "--num-test", "1", "--out",
-                     str(work / "sim"), "--cache-dir", str(work / "cache")]) == 0
-    results = work / "stages.txt"
-    before = HELP_STAGE.format(heavy=HEAVY) + RECORD.format(name="help", results=str(results))
-    after = AUTO_STAGE + RECORD.format(name="auto", results=str(results))
-    [verbose] = vega_hf([(["--verbose", *_evaluate(work, "eval_verbose")], False)], cwd=work, tag="verbose",
-                        before=before, after=after)
-    stages = dict(line.split(" ", 1) for line in results.read_text().splitlines())
-    return {**stages, "verbose": verbose}
+def test_import_and_help_load_neither_torch_nor_transformers(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", HELP_STAGE], cwd=tmp_path, env=_env(), capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert proc.returncode == 0 and proc.stdout.strip() == "help ok", (proc.stdout, proc.stderr[-3000:])
 
 
-def test_import_and_help_load_neither_torch_nor_transformers(probe):
-    assert probe["help"] == "ok"
+def _run_module(argv: list[str], out: str, err: str) -> int:
+    """``python -m vega_hf ARGV`` in this process (runpy, as -m does), fds 1 and 2 (and sys.stdout / stderr,
+    which pytest had replaced) pointed at the files ``out`` and ``err``."""
+    import runpy
+
+    for fd, target in ((1, out), (2, err)):
+        new = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        os.dup2(new, fd)
+        os.close(new)
+    sys.stdout = open(1, "w", closefd=False, buffering=1)  # noqa: SIM115 - this child's streams until it exits
+    sys.stderr = open(2, "w", closefd=False, buffering=1)  # noqa: SIM115
+    sys.argv, code = ["vega-hf", *argv], 0
+    try:
+        runpy.run_module("vega_hf", run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code
+    sys.stdout.flush()
+    sys.stderr.flush()
+    return code
 
 
-def test_import_is_lazy_and_auto_classes_register_when_the_model_is_imported(probe):
-    # Lazy: the help stage checked that `import vega_hf` loads neither torch nor transformers.
-    assert probe["help"] == "ok" and probe["auto"] == "ok"
+def _verbose_child(work: str) -> None:
+    """In a fork: a quiet ``sim build``, then ``--verbose evaluate`` of its test split; exits with the first
+    failing command's status. Writes what --verbose must have undone to ``work/verbose.report``."""
+    import datasets.config
+    import huggingface_hub.constants
+
+    # The environment of tests/test_cli_quiet.py's fresh interpreters (no HF_*_DISABLE_* variable, no
+    # TQDM_DISABLE), and the libraries' values for it: huggingface_hub and datasets read their bar switches at
+    # import, in this process perhaps from a user's environment that set them.
+    env = _env()
+    os.environ.clear()
+    os.environ.update(env)
+    huggingface_hub.constants.HF_HUB_DISABLE_PROGRESS_BARS = None
+    datasets.config.HF_DATASETS_DISABLE_PROGRESS_BARS = None
+    # The CLI's own modules are imported afresh (an import-time switch in them would act as in a user's run),
+    # and ray and gradio (which only `serve` or a command given --ray-address may import; this process may have
+    # imported them for other tests) are forgotten, so that a command importing them shows in sys.modules again.
+    for name in list(sys.modules):
+        if name.startswith("vega_hf.commands") or name.partition(".")[0] in NEVER_IMPORTED:
+            del sys.modules[name]
+    build = ["sim", "build", "--config", "tiny", "--num-train", "1", "--num-test", "1", "--out", "sim",
+             "--cache-dir", "cache"]
+    os.chdir(work)
+    code = _run_module(build, "build.out", "build.log")
+    if code:
+        os._exit(10 + code)
+    code = _run_module(["--verbose", *_evaluate(Path(work), "eval_verbose")], "verbose.out", "verbose.log")
+    with open("verbose.report", "w") as file:
+        print(repr({"loaded": [m for m in NEVER_IMPORTED if m in sys.modules],
+                    "env": {k: os.environ.get(k) for k in ("HF_HUB_DISABLE_PROGRESS_BARS",
+                                                           "HF_DATASETS_DISABLE_PROGRESS_BARS")}}), file=file)
+    os._exit(20 + code if code else 0)
 
 
-def test_verbose_brings_the_library_bars_back(probe):
-    _, err, loaded = probe["verbose"]
+def test_verbose_brings_the_library_bars_back(tmp_path):
+    import ast
+
+    child = multiprocessing.get_context("fork").Process(target=_verbose_child, args=(str(tmp_path),))
+    child.start()
+    child.join(300)
+    if child.is_alive():
+        child.kill()
+        child.join()
+    logs = {name: (tmp_path / name).read_text(errors="replace")[-3000:] if (tmp_path / name).exists() else None
+            for name in ("build.log", "verbose.log")}
+    assert child.exitcode == 0, (child.exitcode, logs)
+    err = (tmp_path / "verbose.log").read_text(errors="replace")
     assert "Loading pipeline components" in err and "Loading weights" in err
     assert "it/s]" in err or "s/it]" in err  # the per-step denoising bar
-    assert not loaded
+    report = ast.literal_eval((tmp_path / "verbose.report").read_text())
+    assert not report["loaded"]  # neither ray nor gradio
+    # The quiet build set them to "1"; --verbose removed them, so the processes a command starts show bars too.
+    assert report["env"] == {"HF_HUB_DISABLE_PROGRESS_BARS": None, "HF_DATASETS_DISABLE_PROGRESS_BARS": None}

@@ -25,8 +25,6 @@ import multiprocessing
 import os
 import signal
 import stat
-import subprocess
-import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -58,10 +56,27 @@ def _partials(parent: Path, name: str = "out") -> list[Path]:
 
 
 def _dead_pid() -> int:
-    """The pid of a process that has exited (and been reaped)."""
-    proc = subprocess.Popen([sys.executable, "-c", "pass"])
-    proc.wait()
-    return proc.pid
+    """The pid of a process that has exited (and been reaped): a fork that exits at once (starting an
+    interpreter for it cost ~0.2 s of CPU)."""
+    pid = os.fork()
+    if pid == 0:
+        os._exit(0)
+    os.waitpid(pid, 0)
+    return pid
+
+
+def _live_child() -> int:
+    """The pid of a fork that sleeps until it is killed (see :func:`_end`)."""
+    pid = os.fork()
+    if pid == 0:
+        time.sleep(120)
+        os._exit(0)
+    return pid
+
+
+def _end(pid: int) -> None:
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
 
 
 def _error_line(capsys) -> str:
@@ -171,11 +186,11 @@ def test_a_sigkilled_conversion_leaves_a_partial_folder_that_the_next_run_remove
 
 
 def test_only_partial_folders_of_gone_processes_of_the_same_output_are_removed(tmp_path, release):
-    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    live = _live_child()
     try:
         folders = {name: tmp_path / name for name in (
             f".out.partial-{_dead_pid()}-0badc0de",        # a killed run of `out`: removed
-            f".out.partial-{live.pid}-0badc0de",           # a run of `out` still going: kept
+            f".out.partial-{live}-0badc0de",               # a run of `out` still going: kept
             f".out2.partial-{_dead_pid()}-0badc0de",       # another output's leftover: kept
             ".out.partial-k3j2_x9a",                       # no owner recorded (older versions): kept
         )}
@@ -185,8 +200,7 @@ def test_only_partial_folders_of_gone_processes_of_the_same_output_are_removed(t
         kept = {name for name, folder in folders.items() if folder.exists()}
         assert kept == set(list(folders)[1:])
     finally:
-        live.kill()
-        live.wait()
+        _end(live)
 
 
 def test_a_run_killed_between_its_two_renames_gets_the_earlier_output_back(tmp_path, release, caplog):

@@ -91,7 +91,8 @@ def test_compare_plans_instructions_side_by_side(planner):
     from vega_hf.serve.app import compare_call
 
     texts = list(sim_scene(SEED).suggestions)
-    gallery, bev, rows, status = compare_call(planner, SEED, texts[:2], "Come to a stop.\n", 4, 3, 0)
+    # The fewest steps the demo takes (2 action, 2 image): nothing below depends on them (~1 s of CPU less).
+    gallery, bev, rows, status = compare_call(planner, SEED, texts[:2], "Come to a stop.\n", 2, 2, 0)
     assert status.startswith("Compared 3 instructions"), status
     assert len(gallery) == 3 and all(isinstance(img, Image.Image) for img, _ in gallery)
     assert [r[1] for r in rows] == texts[:2] + ["Come to a stop."]

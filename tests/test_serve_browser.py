@@ -63,8 +63,9 @@ def browser(tmp_path_factory):
         context.close()
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def page(browser, server):
+    """One page for the file's tests: loading gradio's page costs Chromium ~1.2-2.6 s of CPU each time."""
     page = browser.new_page()
     page.goto(server, wait_until="domcontentloaded")
     page.locator("#instruction textarea").wait_for(timeout=TIMEOUT_MS)
@@ -72,12 +73,24 @@ def page(browser, server):
     page.close()
 
 
+# The status line once a call is done: its message alone (while the call runs, gradio puts its timer, "0.3s",
+# before the previous message) and not the previous call's.
+_DONE = """([selector, before]) => {
+    const text = document.querySelector(selector).innerText.trim();
+    return text !== before && /^(Planned|Error)/.test(text);
+}"""
+
+
 def _plan(page, text: str) -> str:
+    """The status line of one click on Plan. The page is reused, so the status may still show the previous
+    call's message: each call of these tests expects another message than the one before it (an unchanged
+    message would time out, never pass)."""
+    status = page.locator("#status")
+    before = status.inner_text().strip()
     page.locator("#instruction textarea").fill(text)
     page.locator("#plan-button").click()
-    status = page.locator("#status")
-    status.filter(has_text=re.compile("Planned|Error")).wait_for(timeout=TIMEOUT_MS)
-    return status.inner_text()
+    page.wait_for_function(_DONE, arg=["#status", before], timeout=TIMEOUT_MS)
+    return status.inner_text().strip()
 
 
 def _image_size(page, elem_id: str) -> list[int]:
@@ -128,12 +141,34 @@ def _shrink_png(src: Path, dst: Path, width: int = 1000) -> None:
 
 
 def _upload(page, paths) -> None:
-    """A fresh page (an empty file box), the upload source, then ``paths`` in one upload."""
-    page.reload(wait_until="domcontentloaded")
-    page.locator("#instruction textarea").wait_for(timeout=TIMEOUT_MS)
+    """The upload source, the file box emptied (its Clear button: a second upload adds to the files, and a reload
+    would cost Chromium ~1.2 s of CPU), then ``paths`` in one upload; waits until the box lists exactly them."""
+    from playwright.sync_api import expect
+
     page.locator("#source label", has_text="upload frames").click()
+    listed = page.locator("#frames button[aria-label='Remove this file']")  # one per file in the box
+    clear = page.locator("#frames button[aria-label='Clear']")
+    if clear.count():
+        clear.click()
+    expect(listed).to_have_count(0, timeout=TIMEOUT_MS)
     page.locator("#frames input[type=file]").set_input_files([str(p) for p in paths])
     page.locator("#frames", has_text=Path(paths[-1]).stem).wait_for(timeout=TIMEOUT_MS)  # name and suffix: 2 spans
+    expect(listed).to_have_count(len(paths), timeout=TIMEOUT_MS)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A 1-bit grey PNG that declares ``width`` x ``height`` pixels but holds 100 bytes of pixel data: 69 bytes to
+    write (a real 10k x 10k one costs ~0.4 s to encode), and decoding it fails ("image file is truncated"), so
+    the size message proves the upload was refused before it was decoded."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 100))
+            + chunk(b"IEND", b""))
 
 
 def test_bad_input_gets_a_message_in_the_page(page, tmp_path):
@@ -151,7 +186,7 @@ def test_bad_input_gets_a_message_in_the_page(page, tmp_path):
     _upload(page, frames[:3] + [text])
     assert "'notes.txt' is not a PNG, JPEG or WebP image" in _plan(page, "Keep your lane.")
     huge = tmp_path / "huge.png"
-    Image.new("1", (10_000, 10_000)).save(huge)  # 1 bit per pixel: small to make, 100 M pixels to decode
+    huge.write_bytes(_png_header(10_000, 10_000))  # 100 M pixels to decode, were it decoded
     _upload(page, frames[:3] + [huge])
     assert "'huge.png' is 10000 x 10000 pixels" in _plan(page, "Keep your lane.")
     assert "Traceback" not in page.content()
