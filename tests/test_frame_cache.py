@@ -69,7 +69,7 @@ def test_sliding_window_is_bit_identical_and_encodes_one_new_frame_per_call(pipe
         before, seen = len(calls), len(rows)
         on.append(plan(pipe, window(seq, i), seed=i))
         if i == 0:
-            assert calls[before:] == [(4, 4)]  # the cold call: its 4 frames in one batch
+            assert calls[before:] == [(2, 2), (2, 2)]  # the cold call: its 4 frames in two pairs
             continue
         # Every later call encodes exactly one frame, the new one (seq[i + 3]); at this small size a lone frame
         # is padded to a batch of 2 (the first time also probed alone, SingleFramePolicy).
@@ -92,7 +92,7 @@ def test_sliding_window_at_a_size_where_a_lone_frame_is_encoded_alone(tok, monke
     big.enable_frame_cache(max_frames=8)
     calls = count_encodes(monkeypatch, big)
     on = [big.encode_history([window(seq, i)]) for i in range(3)]
-    assert calls == [(4, 4), (2, 1), (1, 1), (1, 1)]  # cold; probe (padded + alone); alone
+    assert calls == [(2, 2), (2, 2), (2, 1), (1, 1), (1, 1)]  # cold (pairs); probe (padded + alone); alone
     assert all(torch.equal(x, y) for a, b in zip(off, on) for x, y in zip(a, b))
 
 
@@ -107,6 +107,22 @@ def test_encode_history_matches_uncached_with_batches_and_repeats(pipe):
     assert got[0].dtype == torch.float32 and got[0].device.type == "cpu"
 
 
+def test_a_call_of_many_frames_gets_the_bits_of_cached_frames(pipe, monkeypatch):
+    """A batch of 16 frames gives other bits than batches of 2-8 (oneDNN blocks a large batch differently:
+    ~5e-7 on this tiny VAE, ~1e-6 on the embedded one), so the uncached path must not encode a call's 16 frames in
+    one batch while the cache encoded them 4 at a time: every frame goes through the VAE in a pair."""
+    seq = frames(6, 16)
+    scenes = [window(seq, i) for i in range(0, 16, 4)]  # 4 scenes x 4 distinct frames: 16 frames, one call
+    calls = count_encodes(monkeypatch, pipe)
+    ref = pipe.encode_history(scenes)
+    assert calls == [(2, 2)] * 8
+    pipe.enable_frame_cache(max_frames=16)
+    for scene in scenes:  # each scene's frames encoded by a call of its own (a sliding window's first call)
+        pipe.encode_history([scene])
+    got = pipe.encode_history(scenes)  # all hits
+    assert all(torch.equal(r, g) for r, g in zip(ref, got))
+
+
 def test_bound_evicts_the_least_recently_used(pipe, monkeypatch):
     seq = frames(5, 8)
     cache = pipe.enable_frame_cache(max_frames=4)
@@ -117,7 +133,7 @@ def test_bound_evicts_the_least_recently_used(pipe, monkeypatch):
     pipe.encode_history([window(seq, 4)])
     assert calls == []  # all hits
     pipe.encode_history([window(seq, 0)])
-    assert calls == [(4, 4)]  # evicted: encoded again
+    assert calls == [(2, 2), (2, 2)]  # evicted: encoded again
 
 
 def test_one_changed_pixel_is_a_miss(pipe, monkeypatch):
@@ -168,7 +184,7 @@ def test_cache_is_keyed_on_the_model(pipe, tok, monkeypatch):
     other.frame_cache = cache  # shared on purpose: must not serve the first VAE's latents
     calls = count_encodes(monkeypatch, other)
     lat, _ = other.encode_history([seq])
-    assert calls == [(4, 4)] and len(cache) == 8
+    assert calls == [(2, 2), (2, 2)] and len(cache) == 8
     other.disable_frame_cache()
     assert torch.equal(lat, other.encode_history([seq])[0])
 
@@ -179,7 +195,7 @@ def test_sampled_history_latents_bypass_the_cache(pipe, monkeypatch):
     plan(pipe, seq)
     calls = count_encodes(monkeypatch, pipe)
     a = plan(pipe, seq, seed=1, sample_history_latents=True)
-    assert calls == [(4, 4)] and (cache.hits, cache.misses) == (0, 4)
+    assert calls == [(4, 4)] and (cache.hits, cache.misses) == (0, 4)  # sampled: one batch, not pairs
     pipe.disable_frame_cache()
     b = plan(pipe, seq, seed=1, sample_history_latents=True)
     assert np.array_equal(a.trajectories, b.trajectories)

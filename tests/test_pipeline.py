@@ -285,7 +285,7 @@ def test_each_frame_and_prefix_computed_once(tok, monkeypatch):
     monkeypatch.setattr(pipe.model, "forward_chunk", count_chunk)
     pipe([frames(1), frames(2)], INSTRUCTIONS[1], num_inference_steps=5, num_trajectories=6,
          generate_future_image=True, future_num_inference_steps=4, generator=torch.Generator().manual_seed(0))
-    assert calls["vae"] == [8]  # 2 scenes x 4 frames, one batch
+    assert calls["vae"] == [2] * 4  # 2 scenes x 4 frames, each once, in pairs (encoders.encode_in_pairs)
     assert calls["vit"] == [4, 4]  # per scene prefill: the ViT sees each frame once (no-text shares it)
     assert calls["cache"] == 2  # one prefill per scene, all contexts and trajectories included
     steps = [2 * 3 * 6 * 10] * 4  # one forward per step: scenes x 3 CFG contexts x 6 trajectories x 10 tokens

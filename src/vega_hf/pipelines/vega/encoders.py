@@ -15,8 +15,8 @@ Measured and not kept (benchmarks/bench_encoders.py, README "Speed"; FLUX-layout
 thread, AMD EPYC with AVX2 and no bf16 instructions): channels-last weights and input, oneDNN-prepacked weights
 (``torch.utils.mkldnn``), ``torch.compile`` (two minutes to compile) -- none faster beyond the noise of a
 shared machine, and each moves the latents' last bits; bf16 autocast -- emulated here, over 20x slower. Batching
-frames of several scenes is what the uncached path already does (one VAE call for all B x K frames); per frame
-it costs what a lone frame costs on one thread.
+frames of several scenes into one big batch would give them other bits (16 frames and up), and per frame it
+costs what a lone frame costs on one thread: every call encodes in pairs (:func:`encode_in_pairs`).
 """
 
 from __future__ import annotations
@@ -55,6 +55,25 @@ def encode_frames(vae, pixels: torch.Tensor, sample: bool = False, generator=Non
     (:func:`batched_layout`)."""
     with batched_layout(vae.encoder) if single else contextlib.nullcontext():
         return vae_encode(vae, pixels, sample, generator)
+
+
+def encode_in_pairs(vae, pixels: torch.Tensor, single: SingleFramePolicy | None = None,
+                    context: tuple = ()) -> torch.Tensor:
+    """(M, 3, H, W) pixels in [-1, 1] -> (M, C, H/8, W/8) model latents (posterior mean), every frame encoded in
+    a VAE batch of exactly two frames: a frame's bits then depend neither on how many frames a call has nor on
+    which of them a frame cache already held. (Batches of 2, 4 and 8 give a frame the same bits on CPU, but a
+    batch of 16 or more other ones: oneDNN blocks a large batch differently, ~1e-6 on the embedded VAE.) An odd
+    last frame goes through ``single`` (alone where that is exact, :class:`SingleFramePolicy`), else it is
+    encoded twice in a pair. Costs what one big batch costs on one thread (per frame, measured); on a GPU the
+    batch of two leaves throughput unused, a price of exactness (a 7B plan's time is its transformer's)."""
+    m = pixels.shape[0]
+    even = m - m % 2
+    parts = [encode_frames(vae, pixels[i:i + 2]) for i in range(0, even, 2)]
+    if m % 2:
+        last = pixels[even:]
+        parts.append(single.encode_one(vae, last, context) if single is not None
+                     else encode_frames(vae, last.repeat(2, 1, 1, 1))[:1])
+    return torch.cat(parts)
 
 
 class SingleFramePolicy:

@@ -9,11 +9,12 @@ gives (``key=``), together with everything else the features depend on (:func:`f
 identity, dtype and device and the image sizes of the model config), so a cache never serves another model's
 or another size's features. It assumes frozen weights: clear it after changing the VAE's weights in place.
 
-Exactness: the uncached path encodes all B x K >= 2 frames of a call in one batch, and a frame's bits do not
-depend on the other frames of a batch (oneDNN; tests/test_frame_cache.py). The cache encodes its misses in one
-batch too; a lone miss is encoded alone in the batched layout when that was checked to give the batched bits for
-this VAE and size, else padded to a batch of 2 (the frame twice): :class:`~.encoders.SingleFramePolicy`. So
-cached plans are bit-identical to uncached ones, and a sliding-window call at the paper's sizes pays one frame.
+Exactness: the VAE encodes every frame in a batch of exactly two, cached or not (:func:`~.encoders.encode_in_pairs`):
+a frame's bits do not depend on the other frame of its pair (oneDNN; tests/test_frame_cache.py), while a batch
+of 16 or more would give it other bits than the batch of 4 a sliding window's call has. A lone miss (or the odd
+last frame) is encoded alone in the batched layout when that was checked to give the pair's bits for this VAE
+and size, else padded to a pair (the frame twice): :class:`~.encoders.SingleFramePolicy`. So cached plans are
+bit-identical to uncached ones, and a sliding-window call at the paper's sizes pays one frame.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 
 from ...models.vega.image_processing import preprocess_frames
-from .encoders import SingleFramePolicy, encode_frames
+from .encoders import SingleFramePolicy, encode_in_pairs
 
 
 def frame_digest(frame) -> tuple:
@@ -97,13 +98,13 @@ class FrameFeatureCache:
 
 def encode_missing(vae, config, frames: list, context: tuple,
                    single: SingleFramePolicy) -> tuple[torch.Tensor, torch.Tensor]:
-    """M >= 1 frames -> (latents (M, C, h, w), ViT pixels (M, 3, H, W)), float32 CPU, in ONE VAE call; a lone
-    frame goes through ``single`` (alone when that is exact for ``context``, else twice in a batch of 2; the
-    first lone frame of a context is encoded both ways, the one check)."""
+    """M >= 1 frames -> (latents (M, C, h, w), ViT pixels (M, 3, H, W)), float32 CPU, encoded in pairs; a lone
+    (or odd last) frame goes through ``single`` (alone when that is exact for ``context``, else twice in a pair;
+    the first lone frame of a context is encoded both ways, the one check)."""
     vae_px, vit_px = preprocess_frames(frames, config)
     with torch.no_grad():  # a cached latent must not hold an autograd graph
         px = vae_px.to(vae.device)
-        lat = single.encode_one(vae, px, context) if len(frames) == 1 else encode_frames(vae, px)
+        lat = encode_in_pairs(vae, px, single, context)
     return lat.float().cpu(), vit_px
 
 

@@ -53,6 +53,7 @@ from ...models.vega.packing import pack
 from ...models.vega.sequence import clean_action_block, noisy_action_block, noisy_image_block
 from ...models.vega.tokenization import check_tokenizer
 from .folder import FolderFormatMixin
+from .encoders import encode_in_pairs
 from .frame_cache import FrameCacheMixin, encode_history_cached
 from .guidance import as_velocity, choose_plans, guide_actions, guide_image
 from .input_checks import (PAPER_SAMPLING, check_action_guidance, check_call_settings, check_future_settings,
@@ -124,7 +125,8 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
 
     # ------------------------------------------------------------------------------------------------ stages
     def encode_history(self, frames: list, sample: bool = False, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Resize every frame once (VAE and ViT sizes) and VAE-encode all of them in one batch.
+        """Resize every frame once (VAE and ViT sizes) and VAE-encode them, two frames per batch (their
+        bits then do not depend on the call's other frames: :func:`~.encoders.encode_in_pairs`).
 
         Args:
             frames: B lists of K frames (checked by :func:`~vega_hf.pipelines.vega.input_checks.check_request`).
@@ -141,8 +143,10 @@ class VegaPipeline(FrameCacheMixin, FolderFormatMixin, DiffusionPipeline):
         b, k = vae_px.shape[:2]
         if sample and isinstance(generator, (list, tuple)):  # one generator per scene
             lat = torch.stack([vae_encode(vae, vae_px[i].to(vae.device), True, generator[i]) for i in range(b)])
-        else:
-            lat = vae_encode(vae, vae_px.flatten(0, 1).to(vae.device), sample, generator).unflatten(0, (b, k))
+        elif sample:
+            lat = vae_encode(vae, vae_px.flatten(0, 1).to(vae.device), True, generator).unflatten(0, (b, k))
+        else:  # in pairs: the bits the frame cache gives (encoders.encode_in_pairs)
+            lat = encode_in_pairs(vae, vae_px.flatten(0, 1).to(vae.device)).unflatten(0, (b, k))
         return lat.float().cpu(), vit_px
 
     def prepare_prefix(self, request, latents, pixels, contexts, future_index=None, use_kv_cache: bool = True):
