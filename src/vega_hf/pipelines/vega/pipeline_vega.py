@@ -52,8 +52,8 @@ from ...models.vega.modeling_vega import VegaModel
 from ...models.vega.packing import pack
 from ...models.vega.sequence import clean_action_block, noisy_action_block, noisy_image_block
 from ...models.vega.tokenization import check_tokenizer
-from .folder import FolderFormatMixin
 from .encoders import encode_in_pairs
+from .folder import FolderFormatMixin
 from .frame_cache import FrameCacheMixin, encode_history_cached
 from .guidance import as_velocity, choose_plans, guide_actions, guide_image
 from .input_checks import (PAPER_SAMPLING, check_action_guidance, check_call_settings, check_future_settings,
