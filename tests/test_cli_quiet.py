@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import inspect
 import json
 import os
 import pty
@@ -43,30 +44,46 @@ ESCAPES = re.compile(r"\x1b\[|\r")  # ANSI sequences (tqdm's cursor-up for neste
 BAR_DESC = re.compile(r"(?:^|[\r\n])([^\r\n|]*?):?\s+\d+%\|")
 TTY = "tty"  # a run's stderr: the pseudo-terminal (else the name of its log file)
 
-# ``python -m vega_hf ARGV`` for each (argv, stdout file, stderr file or fd) in turn, in this interpreter:
-# runpy runs vega_hf/__main__.py as -m does; fds 1 and 2 are pointed at the run's files (sys.stdout / stderr
-# write through them, and isatty() asks the fd each time); the first run that fails stops the rest. After each
-# run, the modules of NEVER_IMPORTED loaded so far are appended to the report file (one JSON list a line).
+def run_cli(argv: list[str], out, err, rebind: bool = False) -> int:
+    """``python -m vega_hf ARGV`` in this interpreter (runpy runs vega_hf/__main__.py as -m does), its exit
+    status returned; fds 1 and 2 are pointed at ``out`` and ``err`` (a file name, or an open fd such as a
+    pseudo-terminal's). sys.stdout / sys.stderr write through those fds (isatty() asks the fd each time); with
+    ``rebind`` they are replaced by new streams on them first (a test process, whose pytest replaced them).
+    Its source also runs in DRIVER's fresh interpreters, so it imports what it needs itself."""
+    import os
+    import runpy
+    import sys
+
+    for fd, target in ((1, out), (2, err)):
+        new = target if isinstance(target, int) else os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        os.dup2(new, fd)
+        if new != target:
+            os.close(new)
+    if rebind:
+        sys.stdout = open(1, "w", closefd=False, buffering=1)  # noqa: SIM115 - the streams until the process exits
+        sys.stderr = open(2, "w", closefd=False, buffering=1)  # noqa: SIM115
+    sys.argv, code = ["vega-hf", *argv], 0
+    try:
+        runpy.run_module("vega_hf", run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code
+    sys.stdout.flush()
+    sys.stderr.flush()
+    return code
+
+
+# Each (argv, stdout file, stderr file or fd) of the runs through run_cli in turn, in one fresh interpreter; the
+# first run that fails stops the rest. After each run, the modules of NEVER_IMPORTED loaded so far are appended
+# to the report file (one JSON list a line).
 # ``before`` / ``after``: Python source run in the interpreter before the first run and after the last one
 # (the Auto classes stage rides on the quiet interpreter that way).
-DRIVER = textwrap.dedent("""
-    import json, os, runpy, sys
+DRIVER = inspect.getsource(run_cli) + textwrap.dedent("""
+    import json, sys
 
     runs, report, never, before, after = json.loads(sys.argv[1])
     exec(before, {"__name__": "before"})
     for argv, out, err in runs:
-        for fd, target in ((1, out), (2, err)):
-            new = target if isinstance(target, int) else os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
-            os.dup2(new, fd)
-            if new != target:
-                os.close(new)
-        sys.argv, code = ["vega-hf", *argv], 0
-        try:
-            runpy.run_module("vega_hf", run_name="__main__")
-        except SystemExit as exc:
-            code = exc.code
-        sys.stdout.flush()
-        sys.stderr.flush()
+        code = run_cli(argv, out, err)
         with open(report, "a") as file:
             print(json.dumps([name for name in never if name in sys.modules]), file=file)
         if code:

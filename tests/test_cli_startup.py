@@ -17,7 +17,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from test_cli_quiet import NEVER_IMPORTED, _env, _evaluate
+from test_cli_quiet import NEVER_IMPORTED, _env, _evaluate, run_cli
 
 HEAVY = ("torch", "transformers", "ray", "gradio")
 
@@ -67,27 +67,6 @@ def test_import_and_help_load_neither_torch_nor_transformers(tmp_path):
     assert proc.returncode == 0 and proc.stdout.strip() == "help ok", (proc.stdout, proc.stderr[-3000:])
 
 
-def _run_module(argv: list[str], out: str, err: str) -> int:
-    """``python -m vega_hf ARGV`` in this process (runpy, as -m does), fds 1 and 2 (and sys.stdout / stderr,
-    which pytest had replaced) pointed at the files ``out`` and ``err``."""
-    import runpy
-
-    for fd, target in ((1, out), (2, err)):
-        new = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
-        os.dup2(new, fd)
-        os.close(new)
-    sys.stdout = open(1, "w", closefd=False, buffering=1)  # noqa: SIM115 - this child's streams until it exits
-    sys.stderr = open(2, "w", closefd=False, buffering=1)  # noqa: SIM115
-    sys.argv, code = ["vega-hf", *argv], 0
-    try:
-        runpy.run_module("vega_hf", run_name="__main__")
-    except SystemExit as exc:
-        code = exc.code
-    sys.stdout.flush()
-    sys.stderr.flush()
-    return code
-
-
 def _verbose_child(work: str) -> None:
     """In a fork: a quiet ``sim build``, then ``--verbose evaluate`` of its test split; exits with the first
     failing command's status. Writes what --verbose must have undone to ``work/verbose.report``."""
@@ -111,10 +90,11 @@ def _verbose_child(work: str) -> None:
     build = ["sim", "build", "--config", "tiny", "--num-train", "1", "--num-test", "1", "--out", "sim",
              "--cache-dir", "cache"]
     os.chdir(work)
-    code = _run_module(build, "build.out", "build.log")
+    code = run_cli(build, "build.out", "build.log", rebind=True)
     if code:
         os._exit(10 + code)
-    code = _run_module(["--verbose", *_evaluate(Path(work), "eval_verbose")], "verbose.out", "verbose.log")
+    code = run_cli(["--verbose", *_evaluate(Path(work), "eval_verbose")], "verbose.out", "verbose.log",
+                   rebind=True)
     with open("verbose.report", "w") as file:
         print(repr({"loaded": [m for m in NEVER_IMPORTED if m in sys.modules],
                     "env": {k: os.environ.get(k) for k in ("HF_HUB_DISABLE_PROGRESS_BARS",
