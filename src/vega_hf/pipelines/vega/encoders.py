@@ -1,4 +1,5 @@
-"""How the history frames go through the VAE encoder: one frame alone with the bits of a batched call.
+"""How the history frames go through the VAE encoder: in pairs (:func:`encode_in_pairs`), and one frame alone with
+the bits it gets in a pair.
 
 Single frames. PyTorch's CPU kernels look at a tensor's strides, and a batch of one frame is laid out
 differently from one frame of a batch: in the FLUX VAE's mid-block attention the output of a (1, C, H, W) call
