@@ -58,6 +58,11 @@ def encode_frames(vae, pixels: torch.Tensor, sample: bool = False, generator=Non
         return vae_encode(vae, pixels, sample, generator)
 
 
+def encode_padded(vae, pixels: torch.Tensor) -> torch.Tensor:
+    """(1, 3, H, W) -> (1, C, h, w) latents: the frame twice in a pair, its first latent (a pair's bits)."""
+    return encode_frames(vae, pixels.repeat(2, 1, 1, 1))[:1]
+
+
 def encode_in_pairs(vae, pixels: torch.Tensor, single: SingleFramePolicy | None = None,
                     context: tuple = ()) -> torch.Tensor:
     """(M, 3, H, W) pixels in [-1, 1] -> (M, C, H/8, W/8) model latents (posterior mean), every frame encoded in
@@ -72,8 +77,7 @@ def encode_in_pairs(vae, pixels: torch.Tensor, single: SingleFramePolicy | None 
     parts = [encode_frames(vae, pixels[i:i + 2]) for i in range(0, even, 2)]
     if m % 2:
         last = pixels[even:]
-        parts.append(single.encode_one(vae, last, context) if single is not None
-                     else encode_frames(vae, last.repeat(2, 1, 1, 1))[:1])
+        parts.append(single.encode_one(vae, last, context) if single is not None else encode_padded(vae, last))
     return torch.cat(parts)
 
 
@@ -93,7 +97,7 @@ class SingleFramePolicy:
         verdict = self._exact.get(context)
         if verdict:
             return encode_frames(vae, pixels, single=True)
-        padded = encode_frames(vae, pixels.repeat(2, 1, 1, 1))[:1]
+        padded = encode_padded(vae, pixels)
         if verdict is None:
             self._exact[context] = torch.equal(encode_frames(vae, pixels, single=True), padded)
         return padded
