@@ -1,5 +1,8 @@
 """Scenes per second of the NAVSIM data path: reading logs, building examples, building a datasets split.
 
+It also times the restricted unpickler against the stock C one (``pickle.loads``, which would run any code) on the
+same log files, alternating, best of 3.
+
     python benchmarks/bench_navsim_read.py                      # a synthetic OpenScene tree, 1920x1080 JPEGs
     python benchmarks/bench_navsim_read.py --navsim-root R --split navtest --max-scenes 500   # real data
 
@@ -9,6 +12,8 @@ Numbers are single-process and depend on the CPU, the disk cache and whatever el
 from __future__ import annotations
 
 import argparse
+import math
+import pickle
 import sys
 import tempfile
 import time
@@ -21,6 +26,7 @@ from vega_hf.data import openscene_format as osf
 from vega_hf.data.instructscene import InstructScene, InstructSceneConfig, iter_examples
 from vega_hf.data.navsim import NavsimReader, split_paths
 from vega_hf.data.navsim_filters import SceneFilter
+from vega_hf.data.safe_pickle import safe_loads
 
 
 def build_synthetic_tree(root: Path, logs: int, frames: int, size=(1920, 1080)) -> None:
@@ -42,6 +48,19 @@ def build_synthetic_tree(root: Path, logs: int, frames: int, size=(1920, 1080)) 
             out.append(osf.make_frame(token=token, timestamp_us=1_600_000_000_000_000 + 500_000 * i, log_name=name,
                                       pose=pose, cams=cams, frame_idx=i, velocity=(8.0, 0.0)))
         osf.write_log(root, "test", name, osf.link_frames(out))
+
+
+def time_unpicklers(paths, repeats: int = 3) -> dict[str, float]:
+    """Best-of-``repeats`` seconds to unpickle every file of ``paths``: the stock C unpickler and ours, alternated."""
+    blobs = [Path(p).read_bytes() for p in paths]
+    best = {"pickle.loads": math.inf, "safe_loads": math.inf}
+    for _ in range(repeats):
+        for name, load in (("pickle.loads", pickle.loads), ("safe_loads", safe_loads)):
+            t0 = time.perf_counter()
+            for blob in blobs:
+                load(blob)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
 
 
 def _rate(n: int, seconds: float) -> str:
@@ -76,6 +95,12 @@ def main(argv=None) -> int:
         n_read = sum(1 for _ in reader)
         t_read = time.perf_counter() - t0
         print(f"read (pickles, slicing, poses, CAM_F0 checks): {_rate(n_read, t_read)}; {reader.stats.summary()}")
+        logs = sorted((root / "navsim_logs").rglob("*.pkl"))[:20]
+        if logs:
+            t = time_unpicklers(logs)
+            mb = sum(p.stat().st_size for p in logs) / 1e6
+            print(f"unpickling {len(logs)} logs ({mb:.2f} MB): pickle.loads {t['pickle.loads']:.3f} s, restricted "
+                  f"safe_loads {t['safe_loads']:.3f} s ({t['safe_loads'] / t['pickle.loads']:.1f}x the stock time)")
 
         cfg = InstructSceneConfig(name="custom", split=args.split, data_dir=str(root), image_size=(w, h),
                                   scene_filter=sf)

@@ -73,6 +73,11 @@ def _deep_dtype(depth):
     return dt
 
 
+# One array state pickled alone (its own PROTO and STOP cut off), to follow an array's own BUILD with a second.
+_STATE_O = pickle.dumps((1, (1,), np.dtype("O"), False, b"A" * 8), protocol=2)[2:-1]
+_STATE_F8 = pickle.dumps((1, (1,), np.dtype("f8"), False, b"A" * 8), protocol=2)[2:-1]
+
+
 def _newobj_ndarray(dtype) -> bytes:
     # NEWOBJ on numpy.ndarray: ndarray.__new__(ndarray, (3,), dtype, b'A' * 24), written by hand.
     args = pickle.dumps(((3,), np.dtype(dtype), b"A" * 24), protocol=2)[2:-1]
@@ -107,6 +112,17 @@ HOSTILE_PICKLES = {
     "bytes(10**12)": (_dumps(_Reduce(bytes, (10**12,))), r"1000000000000"),
     "five bytearray(250 MB) calls": (_dumps([_Reduce(bytearray, (250_000_000,)) for _ in range(5)]), r"limit"),
     "BINBYTES8 claiming 10**12 bytes": (b"\x80\x04\x8e" + (10**12).to_bytes(8, "little") + b".", r"could not"),
+    # The checking pass stands in for numpy's objects; a BUILD on any but a fresh array / dtype is refused.
+    "second BUILD on an array, object dtype": (_dumps(np.zeros(1))[:-1] + _STATE_O + b"b.", r"object"),
+    "second BUILD on an array, float dtype": (_dumps(np.zeros(1))[:-1] + _STATE_F8 + b"b.", r"BUILD"),
+    "BUILD on a numpy scalar": (_dumps(_Reduce(scalar, (np.dtype("f8"), bytes(8)), {"x": 1})), r"BUILD"),
+    "BUILD on a _frombuffer array": (_dumps(_Reduce(_frombuffer, (bytes(8), np.dtype("f8"), (1,), "C"),
+                                                    (1, (1,), np.dtype("f8"), False, b"A" * 8))), r"BUILD"),
+    "BUILD on the dtype global itself": (b"\x80\x02cnumpy\ndtype\n}b.", r"BUILD"),
+    # INST / OBJ call their global like REDUCE does: the same checks apply.
+    "INST numpy.dtype('O8')": (b"(S'O8'\nI00\nI01\ninumpy\ndtype\n.", r"object"),
+    "OBJ numpy.ndarray(3)": (b"(cnumpy\nndarray\nI3\no.", r"numpy\.ndarray"),
+    "NEWOBJ on complex": (b"\x80\x02c__builtin__\ncomplex\n)\x81.", r"NEWOBJ"),
 }
 
 # The child loads each file in turn, then reads every element (repr), as `vega-hf annotate` and the builder would;

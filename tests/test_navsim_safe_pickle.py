@@ -114,3 +114,35 @@ def test_garbage_and_missing_files(tmp_path):
     p = tmp_path / "ok.pkl"
     p.write_bytes(pickle.dumps([1, 2]))
     assert load_pickle_file(p) == [1, 2]
+
+
+def test_a_stream_of_two_pickles_loads_one_at_a_time_and_the_collector_comes_back():
+    import gc
+    import io
+
+    from vega_hf.data.safe_pickle import SafeUnpickler
+
+    first, second = {"a": np.arange(3)}, [np.float32(1.5), "x"]
+    stream = io.BytesIO(pickle.dumps(first, protocol=4) + pickle.dumps(second, protocol=2) + b"tail")
+    assert _equal(SafeUnpickler(stream).load(), first)  # as pickle.load: the stream stops after the pickle
+    assert _equal(SafeUnpickler(stream).load(), second) and stream.read() == b"tail"
+    assert gc.isenabled()  # both passes run with the cyclic collector off; it is back on after a load ...
+    with pytest.raises(UnsafePickleError):
+        safe_loads(pickle.dumps([np.zeros(1), _Plain()]))
+    assert gc.isenabled()  # ... and after a refusal
+    gc.disable()
+    try:
+        safe_loads(pickle.dumps([1]))
+        assert not gc.isenabled()  # a caller's choice is kept
+    finally:
+        gc.enable()
+
+
+def test_cycles_and_shared_objects_keep_their_identity():
+    loop = [np.arange(2)]
+    loop.append(loop)
+    shared = np.ones(2)
+    for protocol in (2, 5):
+        got = safe_loads(pickle.dumps({"loop": loop, "pair": (shared, shared)}, protocol=protocol))
+        assert got["loop"][1] is got["loop"] and got["pair"][0] is got["pair"][1]
+        np.testing.assert_array_equal(got["loop"][0], [0, 1])
