@@ -106,6 +106,8 @@ HOSTILE_PICKLES = {
         _Reduce(np.dtype, ("V8", False, True), (3, "|", None, None, None, 8, 1, 63)), [b"A" * 8])), r"dtype"),
     "dtype(copy=False) then BUILD (the shared float64)": (_dumps(_Reduce(
         np.dtype, ("f8", False, False), (3, ">", None, None, None, -1, -1, 0))), r"copy"),
+    "dtype state with True for an int": (_dumps(_Reduce(np.dtype, ("V1", False, True), (
+        3, "|", None, ("a",), {"a": (np.dtype("u1"), 0)}, 1, True, 16))), r"not what numpy writes"),
     "dtype nested 40 deep": (_dumps(np.zeros(1, dtype=_deep_dtype(40))), r"nested"),
     "BUILD on an OrderedDict": (_dumps(_Reduce(collections.OrderedDict, (), {"x": 1})), r"BUILD"),
     "bytearray(10**12)": (_dumps(_Reduce(bytearray, (10**12,))), r"1000000000000"),

@@ -41,7 +41,7 @@ class _Stand:
 
     def __setstate__(self, state):
         raise Refused(f"BUILD (setting the state of) {self.what} is refused: pickle and numpy only write it for "
-                       "fresh numpy arrays and dtypes")
+                      "fresh numpy arrays and dtypes")
 
     def __repr__(self):
         return self.what
@@ -62,7 +62,7 @@ class _Call(_Stand):
 
 def _ndarray_call(*args):
     raise Refused("it calls numpy.ndarray(...) directly; numpy's own pickles only pass numpy.ndarray to "
-                   "_reconstruct, and ndarray(shape, dtype, buffer) can turn raw bytes into object pointers")
+                  "_reconstruct, and ndarray(shape, dtype, buffer) can turn raw bytes into object pointers")
 
 
 _NDARRAY = _Call("numpy.ndarray", _ndarray_call)  # accepted only as _reconstruct's first argument
@@ -141,7 +141,7 @@ class _OrderedDictStand(collections.OrderedDict):
 
     def __setstate__(self, state):
         raise Refused("BUILD (setting the state of) an OrderedDict is refused: pickle and numpy only write it for "
-                       "fresh numpy arrays and dtypes")
+                      "fresh numpy arrays and dtypes")
 
 
 class Checker(pickle.Unpickler):
@@ -160,7 +160,7 @@ class Checker(pickle.Unpickler):
         key = GLOBALS.get((module, name))
         if key is None:
             raise Refused(f"it needs the global '{module}.{name}', but only builtin containers and numpy "
-                           "arrays/scalars are allowed (no code from a pickle is run)")
+                          "arrays/scalars are allowed (no code from a pickle is run)")
         return self._calls[key]
 
     def persistent_load(self, pid):
@@ -172,7 +172,7 @@ class Checker(pickle.Unpickler):
         if nbytes > self._budget:
             used = self._max_bytes - self._budget
             raise Refused(f"{what} asks for {nbytes} bytes, over the limit of {self._max_bytes} bytes one pickle "
-                           f"may allocate ({used} already used; see max_bytes)")
+                          f"may allocate ({used} already used; see max_bytes)")
         self._budget -= nbytes
 
     # -- builtins ----------------------------------------------------------------------------------------------
@@ -216,19 +216,19 @@ class Checker(pickle.Unpickler):
         if subtype is not _NDARRAY or type(shape) is not tuple or shape != (0,) or type(shape[0]) is not int \
                 or type(typecode) not in (bytes, str) or typecode not in (b"b", "b"):
             raise Refused(f"_reconstruct{short((subtype, shape, typecode))} is not numpy's own array header "
-                           "(numpy.ndarray, (0,), b'b')")
+                          "(numpy.ndarray, (0,), b'b')")
         return _FreshArray(self)
 
     def _dtype(self, code, align=False, copy=True):
         if type(code) is not str or not _TYPE_CODE.fullmatch(code):
             if isinstance(code, str) and code.lstrip("<>|=").startswith("O"):
                 raise Refused(f"numpy dtype {code!r} holds Python objects: its memory is raw object pointers "
-                               "(object arrays are refused)")
+                              "(object arrays are refused)")
             raise Refused(f"numpy dtype {short(code)} is not a plain type code such as 'f8' or 'U5' (numpy writes "
-                           "every dtype, structured ones included, that way)")
+                          "every dtype, structured ones included, that way)")
         if type(align) is not bool or copy is not True:
             raise Refused(f"numpy dtype({code!r}, align={short(align)}, copy={short(copy)}): numpy's pickles pass "
-                           "copy=True (copy=False is numpy's shared dtype, which BUILD would change process-wide)")
+                          "copy=True (copy=False is numpy's shared dtype, which BUILD would change process-wide)")
         return _FreshDtype(self, np.dtype(code, align, True), (code, align, True))
 
     def _usable_dtype(self, dt) -> tuple[np.dtype, int]:
@@ -251,7 +251,7 @@ class Checker(pickle.Unpickler):
         n = _count(shape, "numpy array")
         if type(data) not in (bytes, bytearray) or type(order) is not str or order not in ("C", "F"):
             raise Refused(f"_frombuffer takes (bytes, dtype, shape, 'C' or 'F'), got data {short(data, 40)}, "
-                           f"order {short(order)}")
+                          f"order {short(order)}")
         if len(data) != n * dt.itemsize:
             raise Refused(f"numpy array data is {len(data)} bytes, but shape {shape} of {dt} needs {n * dt.itemsize}")
         self._charge(max(len(data), n), "a numpy array")
@@ -272,23 +272,23 @@ class Checker(pickle.Unpickler):
             self._usable_dtype(dt)  # raises
         if type(fortran) not in (bool, int) or fortran not in (0, 1) or type(data) not in (bytes, str):
             raise Refused(f"numpy array state needs is_fortran 0/1 and data bytes, got {short(fortran)}, "
-                           f"{type(data).__name__}")
+                          f"{type(data).__name__}")
         if len(data) != n * dt.dtype.itemsize:  # a str here is a Python 2 byte string: one char per byte
             raise Refused(f"numpy array data is {len(data)} bytes, but shape {shape} of {dt.dtype} needs "
-                           f"{n * dt.dtype.itemsize}")
+                          f"{n * dt.dtype.itemsize}")
         self._charge(max(len(data), n), "a numpy array")
 
     def _build_dtype(self, fresh: _FreshDtype, state):
         dt = fresh.dtype
         want, depth = self._dtype_from_state(dt, state)
-        # The pickle must be exactly numpy's own for the dtype it describes (the state, with this pickle's dtypes
-        # in it, equal to numpy's state of that dtype made by numpy's constructors). Pass 2's BUILD applies the
-        # same state, which is then what numpy's own unpickling does; here it is applied to pass 1's real dtype so
-        # that later checks (itemsize, fields) read the dtype pass 2 will have.
+        # The pickle must be exactly numpy's own for the dtype it describes: its state, with this pickle's dtypes
+        # in it, the state numpy's constructors give that dtype, leaf by leaf. Pass 2's BUILD applies the pickle's
+        # state, so (by induction over the nested dtypes) exactly numpy's; here numpy's is applied to pass 1's real
+        # dtype, so that later checks (itemsize, fields) read the dtype pass 2 will have.
         reduced = want.__reduce__()
-        if reduced[1] != fresh.args or reduced[2] != _real_dtypes(state):
+        if reduced[1] != fresh.args or not _same_state(reduced[2], state):
             raise Refused(f"numpy dtype({fresh.args[0]!r}) with state {short(state, 160)} is not what numpy "
-                           f"writes for {want} (state {short(reduced[2], 160)})")
+                          f"writes for {want} (state {short(reduced[2], 160)})")
         if depth > MAX_DTYPE_DEPTH:
             raise Refused(f"numpy dtype nested {depth} deep (the limit is {MAX_DTYPE_DEPTH})")
         np.dtype.__setstate__(dt, reduced[2])
@@ -319,7 +319,7 @@ class Checker(pickle.Unpickler):
     def _structured(self, names, fields, elsize, flags) -> tuple[np.dtype, int]:
         if type(names) is not tuple or type(fields) is not dict or not all(type(n) is str for n in names):
             raise Refused(f"numpy structured dtype state needs a tuple of names and a dict of fields, got "
-                           f"{short(names)}, {short(fields)}")
+                          f"{short(names)}, {short(fields)}")
         formats, offsets, titles, depth = [], [], [], 1
         for name in names:
             entry = fields.get(name)
@@ -337,15 +337,19 @@ class Checker(pickle.Unpickler):
         return np.dtype(spec, align=bool(flags & _ALIGNED_STRUCT)), depth
 
 
-def _real_dtypes(state, depth: int = 0):
-    """A dtype state with pass 1's dtype stand-ins replaced by their dtypes (states nest 3 deep at most)."""
-    if type(state) is _FreshDtype:
-        return state.dtype
-    if depth < 3 and type(state) is tuple:
-        return tuple(_real_dtypes(x, depth + 1) for x in state)
-    if depth < 3 and type(state) is dict:
-        return {k: _real_dtypes(v, depth + 1) for k, v in state.items()}
-    return state
+def _same_state(want, got) -> bool:
+    """Whether dtype state ``got`` (the pickle's, pass 1's dtype stand-ins in it) is numpy's ``want`` exactly: the
+    same types and values at every leaf (``True`` is not ``1``), each stand-in's dtype equal to numpy's. The
+    recursion follows ``want``, numpy's own state (3 levels deep at most)."""
+    if type(got) is _FreshDtype:
+        return type(want) is type(got.dtype) and got.dtype == want
+    if type(want) is not type(got):
+        return False
+    if type(got) is tuple:
+        return len(want) == len(got) and all(_same_state(w, g) for w, g in zip(want, got))
+    if type(got) is dict:
+        return want.keys() == got.keys() and all(_same_state(want[k], got[k]) for k in want)
+    return want == got
 
 
 def _with_datetime_unit(dt: np.dtype, meta) -> np.dtype:
