@@ -71,6 +71,7 @@ def test_smoke_run_of_every_arm_writes_its_row(smoke):
     assert {r["fraction"] for r in rows} == {"1.0", "0.25"}
     markdown = (settings.out / "ablations.md").read_text()
     assert "| action only | 1 |" in markdown and "51.8" in markdown and "wm_plan_end | vla" in markdown
+    assert "1 optimiser steps" in markdown and "the labels the instruction was written from" in markdown  # defined
     assert (settings.out / "comparisons.csv").read_text().count("\n") == 1 + 4 * len(A.COMPARISONS)
 
 

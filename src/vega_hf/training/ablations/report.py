@@ -17,7 +17,7 @@ ARM_COLUMNS = (("pdm.pdms", "PDMS"), ("pdm.epdms", "EPDMS"), ("instruction.follo
 
 def report_markdown(rows: list[dict], comparisons: list[dict]) -> str:
     """Per group: each arm's mean +- std over seeds beside the paper's numbers; then the comparisons."""
-    lines = ["# Ablations on InstructScene-Sim", ""]
+    lines = ["# Ablations on InstructScene-Sim", "", *_definitions(rows, comparisons), ""]
     for group in GROUPS:
         arms = [a for a in ARMS if a.group == group and any(r["arm"] == a.name for r in rows)]
         if group in BASE_ROWS and any(r["arm"] == "wm_plan_end" for r in rows):
@@ -45,6 +45,21 @@ def report_markdown(rows: list[dict], comparisons: list[dict]) -> str:
         d, lo, hi = (f"{scale * v:+.1f}" if math.isfinite(v) else "–" for v in (c["difference"], c["low"], c["high"]))
         lines.append(f"| {c['a']} | {c['b']} | {c['metric']} | {d} | [{lo}, {hi}] | {c['n']} | {c['paper']} |")
     return "\n".join(lines) + "\n"
+
+
+def _definitions(rows: list[dict], comparisons: list[dict]) -> list[str]:
+    """What the tables' numbers are: budget, test examples, and what "followed" compares."""
+    steps = sorted({str(r.get("steps")) for r in rows}) or ["?"]
+    n = {c["metric"]: c["n"] for c in comparisons}
+    examples = f"the same {n['pdms']} test examples for every run" if "pdms" in n else "the same test examples"
+    asked = f" ({n['match_instructed']} of them instructed)" if "match_instructed" in n else ""
+    return [f"Each arm trained for {' / '.join(steps)} optimiser steps of 8 samples per seed and evaluated on "
+            f"{examples}{asked}, 1 plan each unless N = 6; mean ± std (sample std) over seeds. PDMS / EPDMS: the "
+            "NAVSIM v1.1 / v2 PDM scores x 100. **followed** (`match_instructed` in the comparisons): the share of "
+            "instructed examples whose plan's rule-based labels (speed, turn, lane change over its 4 s) agree with "
+            "the labels the instruction was written from (the ground-truth future's), on the axes the instruction "
+            "asks for; default-instruction examples ask for nothing and are not counted. It is not agreement with "
+            "the ground truth on every axis. ADE: mean L2 over the 8 planned poses (m)."]
 
 
 def plot_loss_curves(curves: list[dict], folder: Path) -> dict[str, Path]:
