@@ -87,3 +87,57 @@ def test_the_embedded_model_plans_from_frames_and_instruction_alone(images, tmp_
     alone, past = (np.asarray(json.loads((tmp_path / f"{n}.json").read_text())["trajectories"]) for n in ("alone", "past"))
     assert alone.shape == past.shape == (1, 8, 3) and np.isfinite(alone).all()
     assert not np.array_equal(alone, past)
+
+
+# 6 frames of a log, speeding up from 8 to 16 m/s on a gentle curve: each window has other past actions.
+LOG_POSES = [str(v) for x, y, h in zip((-30, -26, -21, -15, -8, 0), (0.6, 0.4, 0.25, 0.1, 0.02, 0),
+                                       (-0.1, -0.08, -0.06, -0.04, -0.02, 0)) for v in (x, y, h)]
+
+
+@pytest.fixture(scope="module")
+def log_images(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("log")
+    paths = []
+    for k in range(6):
+        paths.append(str(folder / f"f{k}.png"))
+        Image.new("RGB", (256, 144), (60 + 25 * k, 120 - 10 * k, 100)).save(paths[-1])
+    return paths
+
+
+def test_a_log_plans_each_window_encoding_each_frame_once(log_images, tmp_path, monkeypatch, capsys):
+    from vega_hf.pipelines.vega import frame_cache
+
+    encoded, encode = [], frame_cache.encode_missing
+    monkeypatch.setattr(frame_cache, "encode_missing",
+                        lambda vae, config, frames, *a: encoded.append(len(frames)) or encode(vae, config, frames, *a))
+    out = tmp_path / "log.json"
+    assert cli.main(plan_args(log_images, "--past-poses", *LOG_POSES, *FAST, "--output", str(out))) == 0
+    assert sum(encoded) == 6 and encoded[0] == 4  # the first window encodes 4 frames, each later one its new frame
+    assert "frame cache: 6 of 12 frames encoded (6 images, 3 windows)" in capsys.readouterr().out
+    windows = json.loads(out.read_text())["windows"]
+    assert [w["images"] for w in windows] == [[1, 4], [2, 5], [3, 6]]
+    for w in windows:  # each window's plan is `vega-hf plan` on its 4 frames alone, bit for bit
+        i = w["images"][0] - 1
+        alone = tmp_path / f"alone{i}.json"
+        assert cli.main(plan_args(log_images[i:i + 4], "--past-poses", *LOG_POSES[3 * i:3 * i + 12], *FAST,
+                                  "--output", str(alone))) == 0
+        assert json.loads(alone.read_text())["trajectories"] == w["trajectories"]
+
+
+@pytest.mark.parametrize("extra, expected", [
+    (["--past-poses", *PAST_POSES], "--past-poses: expected 3 numbers ('x y heading' per image) for 6 images, 18"),
+    (["--past-actions", *PAST_ACTIONS], "--past-actions: expected 3 numbers ('dx dy dtheta' per pair of images) "
+                                         "for 6 images, 15"),
+    (["--future-image", "f.png"], "--future-image: plans the future image of one scene; give 4 --images, not 6"),
+])
+def test_a_log_with_mismatched_options_fails_before_loading(log_images, tmp_path, capsys, extra, expected):
+    extra = [str(tmp_path / v) if v.endswith(".png") else v for v in extra]
+    assert cli.main(plan_args(log_images, *extra)) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith("vega-hf plan: error: ") and expected in captured.err, captured.err
+    assert "Loading" not in captured.err and not captured.out
+
+
+def test_fewer_than_four_images_are_refused(images, capsys):
+    assert cli.main(plan_args(images[:3], "--past-poses", *PAST_POSES[:9])) == 2
+    assert "--images: expected 4 history frames" in capsys.readouterr().err

@@ -1,6 +1,7 @@
-"""``vega-hf plan``: plan one scene from 4 front-camera frames and an instruction.
+"""``vega-hf plan``: plan one scene from 4 front-camera frames and an instruction, or every 4-frame window of a log.
 
     vega-hf plan --pipeline DIR --images t-1.5.png t-1.0.png t-0.5.png t0.png --instruction "Turn left."
+    vega-hf plan --pipeline DIR --images f00.png f01.png ... f11.png --instruction "Keep the lane."   # a log
     vega-hf plan --random-tiny [--instruction ...] [--scene-seed 3] [--future-image future.png]
 
 ``--pipeline`` loads a folder written by ``VegaPipeline.save_pretrained``. ``--random-tiny`` builds a tiny
@@ -25,6 +26,12 @@ An ego driving straight at 10 m/s, either way::
     vega-hf plan --pipeline src/vega_hf/assets/vega-sim --images t-1.5.png t-1.0.png t-0.5.png t0.png \\
         --past-actions 5 0 0 5 0 0 5 0 0
 
+More than 4 ``--images`` are the frames of one log at 2 Hz, oldest first: the command plans each window of 4
+consecutive frames (frames 1-4, 2-5, ...), as a driving stack calling the planner every 0.5 s would, with the
+pipeline's frame cache on, so each window after the first encodes only its new frame. Each window's plan is
+bit-identical to ``vega-hf plan`` on those 4 frames alone (same ``--seed``). The past motion then covers the
+whole log: ``--past-poses`` a pose per image, ``--past-actions`` a delta per consecutive pair.
+
 The folders of ``--output`` and ``--future-image`` are checked before planning, so a typo fails at once.
 """
 
@@ -45,7 +52,8 @@ PAST_POSES_EXAMPLE = "--past-poses -15 0 0 -10 0 0 -5 0 0 0 0 0"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.description = "Plan one scene from 4 front-camera frames (oldest first) and an instruction."
+    parser.description = ("Plan one scene from 4 front-camera frames (oldest first) and an instruction;\n"
+                          "with more frames, every window of 4 along the log.")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter  # keep the example below on its own line
     parser.epilog = ("A model trained with interleaved past actions (the embedded vega-sim one) also needs the\n"
                      "ego's past motion, --past-poses or --past-actions. Driving straight at 10 m/s:\n"
@@ -53,17 +61,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--pipeline", metavar="DIR", help="a VegaPipeline folder (save_pretrained)")
     src.add_argument("--random-tiny", action="store_true", help="a tiny random-weight pipeline built in memory")
-    parser.add_argument("--images", nargs="+", metavar="FILE", help="the history frames, oldest first (4)")
+    parser.add_argument("--images", nargs="+", metavar="FILE",
+                        help="the history frames, oldest first (4); more: the frames of a log at 2 Hz, each window "
+                             "of 4 planned (the frame cache encodes each frame once)")
     parser.add_argument("--instruction", default=None, help="driving instruction (default: the model's default)")
     past = parser.add_mutually_exclusive_group()
-    past.add_argument("--past-poses", nargs=12, type=float, metavar=("X", "Y", "HEADING") * 4,
-                      help="the ego's past motion as 'x y heading' of each of the 4 history frames, oldest first "
+    past.add_argument("--past-poses", nargs="+", type=float, metavar="X Y HEADING",
+                      help="the ego's past motion as 'x y heading' of each history frame (each image), oldest first "
                            "(m, m, rad; any one frame, e.g. the current ego frame where the last pose is 0 0 0); "
                            "for models with interleaved past actions (example below)")
-    past.add_argument("--past-actions", nargs=9, type=float, metavar=("DX", "DY", "DTHETA") * 3,
-                      help="the ego's past motion as 3 deltas 'dx dy dtheta' from each history frame to the next, "
-                           "each in the frame of the earlier one, oldest first (m, m, rad per 0.5 s); instead of "
-                           "--past-poses (straight at 10 m/s: 5 0 0 5 0 0 5 0 0)")
+    past.add_argument("--past-actions", nargs="+", type=float, metavar="DX DY DTHETA",
+                      help="the ego's past motion as deltas 'dx dy dtheta' from each history frame (image) to the "
+                           "next, each in the frame of the earlier one, oldest first (m, m, rad per 0.5 s); instead "
+                           "of --past-poses (straight at 10 m/s over 4 frames: 5 0 0 5 0 0 5 0 0)")
     parser.add_argument("--num-trajectories", type=int, default=None,
                         help="plans to sample, all printed (default: the pipeline's setting, else 1)")
     parser.add_argument("--steps", type=int, default=None, help="points of the action grid (default: the "
@@ -187,10 +197,11 @@ def _check_image_extension(path: str, option: str) -> None:
                          "use e.g. .png")
 
 
-def past_actions_from_args(args, config) -> np.ndarray | None:
-    """The (3, 3) raw past deltas of ``--past-poses`` / ``--past-actions``, checked against what the model takes
-    (``config.history_actions``), or None for a model trained without past actions or with droppable ones
-    (``config.past_actions_droppable``) when neither option is given."""
+def past_actions_from_args(args, config, num_frames: int = 4) -> np.ndarray | None:
+    """The (num_frames - 1, 3) raw past deltas of ``--past-poses`` / ``--past-actions`` (a pose per frame / a delta
+    per consecutive pair), checked against what the model takes (``config.history_actions``), or None for a model
+    trained without past actions or with droppable ones (``config.past_actions_droppable``) when neither option
+    is given."""
     given = next((name for name, value in (("--past-poses", args.past_poses), ("--past-actions", args.past_actions))
                   if value is not None), None)
     if config.history_actions == "none":
@@ -207,11 +218,16 @@ def past_actions_from_args(args, config) -> np.ndarray | None:
     if config.num_history_frames != 4:
         raise ValueError(f"{given}: takes the motion over 4 history frames; this model has "
                          f"{config.num_history_frames}")
+    values, per = (args.past_poses, num_frames) if args.past_poses is not None else (args.past_actions, num_frames - 1)
+    if len(values) != 3 * per:
+        what = "'x y heading' per image" if args.past_poses is not None else "'dx dy dtheta' per pair of images"
+        raise ValueError(f"{given}: expected 3 numbers ({what}) for {num_frames} images, {3 * per} in all; "
+                         f"got {len(values)}")
     if args.past_poses is not None:
         from ..utils.poses import past_actions_from_poses
 
-        return past_actions_from_poses(np.reshape(args.past_poses, (4, 3)))
-    return np.asarray(args.past_actions, dtype=np.float64).reshape(3, 3)
+        return past_actions_from_poses(np.reshape(values, (num_frames, 3)))
+    return np.asarray(values, dtype=np.float64).reshape(num_frames - 1, 3)
 
 
 def _model_config(args):
@@ -247,7 +263,15 @@ def main(args) -> int:
     if args.output:
         _check_destination(args.output, "--output")
     frames, where, scene = _frames(args)
-    past = past_actions_from_args(args, _model_config(args))
+    config = _model_config(args)
+    if len(frames) < config.num_history_frames:
+        raise ValueError(f"--images: expected {config.num_history_frames} history frames (oldest first; more: the "
+                         f"frames of a log), got {len(frames)}")
+    past = past_actions_from_args(args, config, len(frames))
+    windows = _windows(len(frames), config.num_history_frames)
+    if len(windows) > 1 and args.future_image:
+        raise ValueError(f"--future-image: plans the future image of one scene; give {config.num_history_frames} "
+                         f"--images, not {len(frames)}")
 
     import torch
 
@@ -261,17 +285,29 @@ def main(args) -> int:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     pipe = pipe.to(device)
     pipe.set_progress_bar_config(disable=not getattr(args, "verbose", False))  # seconds of work: no per-step bar
-    generator = torch.Generator("cpu").manual_seed(args.seed)
-    out = pipe(frames, args.instruction, num_inference_steps=args.steps, num_trajectories=args.num_trajectories,
-               past_actions=past, generate_future_image=bool(args.future_image), generator=generator,
-               future_num_inference_steps=args.future_steps, output_type="pil")
+    if len(windows) > 1:
+        cache = pipe.enable_frame_cache(max_frames=2 * config.num_history_frames)  # exact; 1 new frame per window
     print(f"Planned {where} with instruction: {args.instruction or config.default_instruction!r}")
     if args.random_tiny:
         print(RANDOM_WEIGHTS_NOTE)
-    chosen = int(out.selected_index[0])
-    for n, poses in enumerate(out.trajectories[0]):
-        mark = " (the pipeline's choice)" if len(out.trajectories[0]) > 1 and n == chosen else ""
-        print(_format_plan(poses, f"trajectory {n}{mark} (ego frame at t0):"))
+    records = []
+    for start, stop in windows:
+        generator = torch.Generator("cpu").manual_seed(args.seed)  # each window as `vega-hf plan` on it alone
+        out = pipe(frames[start:stop], args.instruction, num_inference_steps=args.steps,
+                   num_trajectories=args.num_trajectories, past_actions=None if past is None else past[start:stop - 1],
+                   generate_future_image=bool(args.future_image), generator=generator,
+                   future_num_inference_steps=args.future_steps, output_type="pil")
+        chosen = int(out.selected_index[0])
+        if len(windows) > 1:
+            print(f"window of images {start + 1}-{stop} (t0 = image {stop}):")
+        for n, poses in enumerate(out.trajectories[0]):
+            mark = " (the pipeline's choice)" if len(out.trajectories[0]) > 1 and n == chosen else ""
+            print(_format_plan(poses, f"trajectory {n}{mark} (ego frame at t0):"))
+        records.append({"trajectories": out.trajectories[0].tolist(), "actions": out.actions[0].tolist(),
+                        "selected_index": chosen})
+    if len(windows) > 1:
+        print(f"frame cache: {cache.misses} of {cache.misses + cache.hits} frames encoded "
+              f"({len(frames)} images, {len(windows)} windows)")
     if scene is not None:
         print(_format_plan(scene.default_future[:config.action_horizon],
                            f"sim expert future for its default intent ({scene.default_intent}), for comparison:"))
@@ -285,14 +321,23 @@ def main(args) -> int:
                 args.future_image)[1].lower()])
         print(f"wrote the predicted future front image to {args.future_image}")
     if args.output:
-        record = {"instruction": args.instruction or config.default_instruction,
-                  "random_weights": bool(args.random_tiny), "trajectories": out.trajectories[0].tolist(),
-                  "actions": out.actions[0].tolist(), "selected_index": chosen}
+        head = {"instruction": args.instruction or config.default_instruction, "random_weights": bool(args.random_tiny)}
+        # One scene: its plan's fields at the top level; a log: one entry per window (images 1-based, inclusive).
+        record = head | records[0] if len(windows) == 1 else head | {"windows": [
+            {"images": [start + 1, stop], **r} for (start, stop), r in zip(windows, records)]}
         from ..utils.io import atomic_write_text
 
         atomic_write_text(args.output, json.dumps(record, indent=2))
         print(f"wrote {args.output}")
     return 0
+
+
+def _windows(num_frames: int, history: int) -> list[tuple[int, int]]:
+    """[start, stop) of each window of ``history`` consecutive frames; fewer frames: one window of them all
+    (the pipeline names the count it expects)."""
+    if num_frames <= history:
+        return [(0, num_frames)]
+    return [(i, i + history) for i in range(num_frames - history + 1)]
 
 
 if __name__ == "__main__":  # pragma: no cover
