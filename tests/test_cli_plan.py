@@ -16,14 +16,18 @@ PAST_ACTIONS = ["5", "0", "0"] * 3  # the same motion as raw deltas
 FAST = ["--steps", "3", "--num-trajectories", "1", "--seed", "7"]
 
 
+def write_frames(folder, colours) -> list[str]:
+    """One flat 256x144 PNG per colour, oldest first; their paths."""
+    paths = []
+    for k, colour in enumerate(colours):
+        paths.append(str(folder / f"t{k}.png"))
+        Image.new("RGB", (256, 144), colour).save(paths[-1])
+    return paths
+
+
 @pytest.fixture(scope="module")
 def images(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("frames")
-    paths = []
-    for k in range(4):
-        paths.append(str(folder / f"t{k}.png"))
-        Image.new("RGB", (256, 144), (90 + 20 * k, 110, 100)).save(paths[-1])
-    return paths
+    return write_frames(tmp_path_factory.mktemp("frames"), [(90 + 20 * k, 110, 100) for k in range(4)])
 
 
 def plan_args(images, *extra, pipeline=None):
@@ -96,12 +100,7 @@ LOG_POSES = [str(v) for x, y, h in zip((-30, -26, -21, -15, -8, 0), (0.6, 0.4, 0
 
 @pytest.fixture(scope="module")
 def log_images(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("log")
-    paths = []
-    for k in range(6):
-        paths.append(str(folder / f"f{k}.png"))
-        Image.new("RGB", (256, 144), (60 + 25 * k, 120 - 10 * k, 100)).save(paths[-1])
-    return paths
+    return write_frames(tmp_path_factory.mktemp("log"), [(60 + 25 * k, 120 - 10 * k, 100) for k in range(6)])
 
 
 def test_a_log_plans_each_window_encoding_each_frame_once(log_images, tmp_path, monkeypatch, capsys):
