@@ -333,10 +333,7 @@ def main(args) -> int:
 
 
 def _windows(num_frames: int, history: int) -> list[tuple[int, int]]:
-    """[start, stop) of each window of ``history`` consecutive frames; fewer frames: one window of them all
-    (the pipeline names the count it expects)."""
-    if num_frames <= history:
-        return [(0, num_frames)]
+    """[start, stop) of each window of ``history`` consecutive frames (``main`` refuses fewer frames)."""
     return [(i, i + history) for i in range(num_frames - history + 1)]
 
 
